@@ -1,0 +1,153 @@
+"""Local solvers for the translation-free problem (12) in normalized units.
+
+They are fast and certify nothing. Shape* uses :func:`refine` to polish its rounded
+solution; Shape# can use them as its inner solver; the benchmarks use :func:`altern` as
+the "Altern" baseline of Zhou et al. (alternating minimization from the mean shape,
+ref. [49] of Yang & Carlone 2020).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from .problem import NormalizedProblem
+from .rotations import exp_so3, random_rotation, rotation_from_two_rows
+
+
+@dataclass(frozen=True)
+class LocalSolution:
+    coefficients: np.ndarray   # normalized units
+    rotation: np.ndarray
+    objective: float           # f_n
+    iterations: int
+
+
+def _shape(problem: NormalizedProblem, coefficients) -> np.ndarray:
+    return np.tensordot(coefficients, problem.basis, axes=1)
+
+
+def solve_coefficients(problem: NormalizedProblem, rotation, upper=np.inf) -> np.ndarray:
+    """argmin over 0 <= c <= upper of f_n(c, R) for fixed R: a bounded least squares (NNLS).
+
+    The lasso term is folded in by completing the square: with A^T A = L L^T,
+    ||A c - b||^2 + alpha . c = ||L^T c - L^{-1} (A^T b - alpha / 2)||^2 + const.
+    """
+    sqrt_w = np.sqrt(problem.weights)[:, None]
+    columns = np.einsum('knd,ed->kne', problem.basis, problem.projection @ rotation)   # (K, N, 2)
+    A = (columns * sqrt_w[None]).reshape(problem.num_shapes, -1).T
+    b = (problem.keypoints * sqrt_w).ravel()
+    gram = A.T @ A
+    gram += np.eye(len(gram)) * (1e-12 * np.trace(gram) / len(gram) + 1e-300)
+    chol = np.linalg.cholesky(gram)
+    target = np.linalg.solve(chol, A.T @ b - problem.alpha / 2.0)
+    upper_bounds = np.broadcast_to(np.asarray(upper, float), (problem.num_shapes,))
+    return lsq_linear(chol.T, target, bounds=(np.zeros(problem.num_shapes), upper_bounds),
+                      method='bvls').x
+
+
+def project_rotation(problem: NormalizedProblem, coefficients) -> np.ndarray:
+    """The R step of Altern: unconstrained 2 x 3 least squares for Pi R, projected to SO(3)."""
+    shape = _shape(problem, coefficients)                   # (N, 3)
+    w = problem.weights
+    cross = (w[:, None] * problem.keypoints).T @ shape      # 2 x 3
+    second = (w[:, None] * shape).T @ shape                 # 3 x 3
+    rows = cross @ np.linalg.pinv(second)
+    rows /= np.diag(problem.projection)[:2, None]
+    return rotation_from_two_rows(rows)
+
+
+def mean_shape_coefficients(problem: NormalizedProblem) -> np.ndarray:
+    """Normalized coefficients of the caller's mean shape, c_k = 1 / K."""
+    return problem.to_normalized_coefficients(np.full(problem.num_shapes, 1.0 / problem.num_shapes))
+
+
+def altern(problem: NormalizedProblem, coefficients=None, rotation=None, upper=np.inf,
+           max_iterations: int = 200, tolerance: float = 1e-10) -> LocalSolution:
+    """Alternating minimization: R by projection, c by NNLS, from the mean shape by default."""
+    c = mean_shape_coefficients(problem) if coefficients is None else np.asarray(coefficients, float)
+    c = np.clip(c, 0.0, upper)
+    R = project_rotation(problem, c) if rotation is None else np.asarray(rotation, float)
+    previous = np.inf
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        c = solve_coefficients(problem, R, upper)
+        R = project_rotation(problem, c)
+        value = problem.objective(R, c)
+        if previous - value <= tolerance * max(abs(previous), 1e-300):
+            break
+        previous = value
+    return LocalSolution(c, R, problem.objective(R, c), iterations)
+
+
+def _jacobian(problem: NormalizedProblem, coefficients, rotation):
+    """Weighted residuals e_i = sqrt(w_i) (z_i - Pi R S_i) and their Jacobian in (omega, c),
+    for the perturbation R <- exp([omega]_x) R."""
+    sqrt_w = np.sqrt(problem.weights)
+    Pi = problem.projection
+    rotated = _shape(problem, coefficients) @ rotation.T                     # (N, 3): R S_i
+    residuals = (problem.keypoints - rotated @ Pi.T) * sqrt_w[:, None]
+    # d(Pi [omega]_x R S_i)/d omega = -Pi [R S_i]_x, so de/d omega = Pi [R S_i]_x.
+    skew = np.zeros((len(rotated), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -rotated[:, 2], rotated[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = rotated[:, 2], -rotated[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -rotated[:, 1], rotated[:, 0]
+    d_omega = np.einsum('ea,nab->neb', Pi, skew) * sqrt_w[:, None, None]       # (N, 2, 3)
+    d_coeff = -np.einsum('knd,ed->nek', problem.basis, Pi @ rotation) * sqrt_w[:, None, None]
+    jac = np.concatenate([d_omega, d_coeff], axis=2).reshape(-1, 3 + problem.num_shapes)
+    return residuals.ravel(), jac
+
+
+def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
+           max_iterations: int = 100, tolerance: float = 1e-14) -> LocalSolution:
+    """Levenberg-Marquardt on SO(3) x [0, upper]^K from a starting point; never increases f_n.
+
+    Each step solves the bounded damped least squares
+        min ||e + J d||^2 + a . d + lam ||d||^2   (a = lasso gradient), lower <= d_c <= upper - c
+    with the linear term folded into the damping rows.
+    """
+    K = problem.num_shapes
+    c = np.clip(np.asarray(coefficients, float), 0.0, upper)
+    R = np.asarray(rotation, float)
+    value = problem.objective(R, c)
+    linear = np.concatenate([np.zeros(3), problem.alpha])
+    upper_c = np.broadcast_to(np.asarray(upper, float), (K,))
+    damping = 1e-6
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        residuals, jac = _jacobian(problem, c, R)
+        scale = np.sqrt(damping * max(np.max(np.sum(jac ** 2, axis=0)), 1e-300))
+        system = np.vstack([jac, scale * np.eye(3 + K)])
+        rhs = -np.concatenate([residuals, linear / (2.0 * scale)])
+        lower = np.concatenate([np.full(3, -np.inf), -c])
+        upper_step = np.concatenate([np.full(3, np.inf), upper_c - c])
+        step = lsq_linear(system, rhs, bounds=(lower, np.maximum(upper_step, lower + 1e-300)),
+                          method='bvls').x
+        c_new = np.clip(c + step[3:], 0.0, upper_c)
+        R_new = exp_so3(step[:3]) @ R
+        value_new = problem.objective(R_new, c_new)
+        if value_new <= value:
+            improvement = value - value_new
+            c, R, value = c_new, R_new, value_new
+            damping = max(damping / 10.0, 1e-12)
+            if improvement <= tolerance * max(value, 1e-300) or np.linalg.norm(step) < 1e-13:
+                break
+        else:
+            damping *= 10.0
+            if damping > 1e8:
+                break
+    return LocalSolution(c, R, value, iterations)
+
+
+def multistart(problem: NormalizedProblem, starts: int, rng: np.random.Generator,
+               upper=np.inf) -> LocalSolution:
+    """Best of Altern + refine from random rotations (and from the mean shape)."""
+    best = None
+    for start in range(starts):
+        rotation = None if start == 0 else random_rotation(rng)
+        coarse = altern(problem, rotation=rotation, upper=upper, max_iterations=50)
+        solution = refine(problem, coarse.coefficients, coarse.rotation, upper=upper)
+        if best is None or solution.objective < best.objective:
+            best = solution
+    return best

@@ -1,0 +1,168 @@
+"""Shape*: certifiably optimal shape reconstruction (Yang & Carlone 2020, Sec. 5).
+
+Pipeline per problem: translation elimination and normalization (Theorem 4, Sec. 5.1),
+the order-2 moment relaxation (Prop. 9, or Prop. 6 with ``full_relaxation=True``) solved by
+SCS on conic data built once per K, rounding (Prop. 7), a local polish of the rounded
+point, a lower bound that is valid whatever SCS returned, the relative gap (eq. (24)) and
+the translation (eq. (15)).
+"""
+from __future__ import annotations
+
+import functools
+import threading
+import time
+
+import numpy as np
+import scs
+
+from .certificate import (Certificate, eigenvalue_ratio, moment_spectrum, numerical_rank,
+                          relative_gap, round_moment_matrix)
+from .estimate import Estimate
+from .local import refine
+from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis
+from .relaxation import MomentRelaxation
+
+# Coefficients within this fraction of the box edge count as touching the bound.
+BOUND_CONTACT = 1e-4
+
+
+@functools.lru_cache(maxsize=16)
+def moment_relaxation(num_shapes: int, full: bool = False) -> MomentRelaxation:
+    """The data-independent conic structure, built once per (K, full) and shared."""
+    return MomentRelaxation(num_shapes, full)
+
+
+class ShapeStar:
+    """Certifiable solver for eq. (11) with a fixed basis.
+
+    Parameters: ``alpha`` (lasso), ``sx``/``sy`` (eq. (10)), ``gap_tolerance`` (largest relative
+    gap that counts as certified), ``eps`` and ``max_iters``/``time_limit_s`` (SCS accuracy
+    and limits), ``coefficient_bound`` (the box c_n <= bound of eq. (18), in units of the
+    Sec. 5.1 normalization), ``max_bound_expansions`` (how often the box is doubled when the
+    estimate touches it), ``polish`` (local refinement of the rounded point; it never raises
+    the objective and keeps the certificate valid), ``full_relaxation`` (Prop. 6 instead of 9).
+    """
+
+    name = 'shape_star'
+
+    def __init__(self, basis, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
+                 gap_tolerance: float = 1e-3, eps: float = 1e-8, max_iters: int = 20000,
+                 time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
+                 max_bound_expansions: int = 3, polish: bool = True, full_relaxation: bool = False):
+        self.basis = validate_basis(basis)
+        if not 0 < gap_tolerance < 1:
+            raise ProblemError('gap_tolerance', f'must be in (0, 1), got {gap_tolerance}')
+        if not 0 < eps < 1:
+            raise ProblemError('eps', f'must be in (0, 1), got {eps}')
+        if max_iters < 1:
+            raise ProblemError('max_iters', 'must be >= 1')
+        if not coefficient_bound > 0:
+            raise ProblemError('coefficient_bound', 'must be > 0')
+        if max_bound_expansions < 0:
+            raise ProblemError('max_bound_expansions', 'must be >= 0')
+        ShapeProblem.create(np.zeros((self.basis.shape[1], 2)) + np.arange(self.basis.shape[1])[:, None],
+                            self.basis, alpha=alpha, sx=sx, sy=sy)   # validates alpha, sx, sy
+        self.alpha, self.sx, self.sy = float(alpha), float(sx), float(sy)
+        self.gap_tolerance = float(gap_tolerance)
+        self.coefficient_bound = float(coefficient_bound)
+        self.max_bound_expansions = int(max_bound_expansions)
+        self.polish = polish
+        self.relaxation = moment_relaxation(self.basis.shape[0], bool(full_relaxation))
+        self._settings = dict(eps_abs=eps, eps_rel=eps, eps_infeas=1e-12, max_iters=int(max_iters),
+                              verbose=False)
+        if time_limit_s > 0:
+            self._settings['time_limit_secs'] = float(time_limit_s)
+        self._scs = None
+        self._lock = threading.Lock()
+
+    def solve(self, keypoints, weights=None) -> Estimate:
+        """Solve eq. (11) for N x 2 keypoints (pixels) and optional weights (0 = missing)."""
+        problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
+        return self.solve_problem(problem)
+
+    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+        start = time.perf_counter()
+        factor = self.coefficient_bound
+        for expansion in range(self.max_bound_expansions + 1):
+            normalized = NormalizedProblem.from_problem(problem, factor)
+            result = self._solve_normalized(normalized)
+            if not result['bound_active'] or expansion == self.max_bound_expansions:
+                break
+            factor *= 2.0
+        return self._estimate(normalized, result, time.perf_counter() - start)
+
+    # ------------------------------------------------------------------ internals
+    def _run_scs(self, q: np.ndarray) -> dict:
+        with self._lock:
+            if self._scs is None:
+                data = dict(A=self.relaxation.A, b=self.relaxation.b, c=q)
+                self._scs = scs.SCS(data, self.relaxation.cone, **self._settings)
+            else:
+                self._scs.update(c=q)
+            return self._scs.solve(warm_start=True)
+
+    def _solve_normalized(self, normalized: NormalizedProblem) -> dict:
+        relaxation = self.relaxation
+        K = normalized.num_shapes
+        q = relaxation.objective_vector(normalized)
+        solution = self._run_scs(q)
+        status = str(solution['info'].get('status', 'unknown'))
+        dual = solution['y']
+        lower = relaxation.valid_lower_bound(q, dual) if np.all(np.isfinite(dual)) else float('-inf')
+        primal = solution['x']
+        if np.all(np.isfinite(primal)):
+            values, vectors = moment_spectrum(relaxation.moment_matrix(primal))
+            coefficients, rotation = round_moment_matrix(values, vectors, K)
+            ratio, rank = eigenvalue_ratio(values), numerical_rank(values)
+        else:
+            coefficients, rotation = np.zeros(K), np.eye(3)
+            ratio, rank = float('nan'), 0
+        value = normalized.objective(rotation, coefficients)
+        if self.polish:
+            polished = refine(normalized, coefficients, rotation, upper=1.0)
+            if polished.objective <= value:
+                coefficients, rotation, value = polished.coefficients, polished.rotation, polished.objective
+        bound_active = bool(np.any(coefficients >= 1.0 - BOUND_CONTACT))
+        if not bound_active:
+            # Does a better point lie just outside the box? (A local check, not a proof.)
+            outside = refine(normalized, coefficients, rotation, upper=np.inf, max_iterations=20)
+            bound_active = bool(np.any(outside.coefficients > 1.0)
+                                and outside.objective < value - 1e-9 * max(value, q[0]))
+        return dict(q=q, lower=lower, status=status, coefficients=coefficients, rotation=rotation,
+                    value=value, ratio=ratio, rank=rank, bound_active=bound_active)
+
+    def _estimate(self, normalized: NormalizedProblem, result: dict, elapsed: float) -> Estimate:
+        problem = normalized.problem
+        gap = relative_gap(result['value'], result['lower'], reference=float(result['q'][0]))
+        certified = gap <= self.gap_tolerance and not result['bound_active']
+        if result['bound_active']:
+            reason = ('coefficient bound active: the optimum over the box 0 <= c <= coefficient_bound '
+                      'may not be the optimum of eq. (11)')
+        elif certified:
+            reason = f'global optimum over 0 <= c <= coefficient_bound, relative gap {gap:.2e}'
+        else:
+            reason = f'relative gap {gap:.2e} exceeds {self.gap_tolerance:.1e} (solver status {result["status"]})'
+        certificate = Certificate(
+            certified=bool(certified),
+            lower_bound=result['lower'] * normalized.objective_scale,
+            relative_gap=float(gap),
+            eig_ratio=float(result['ratio']),
+            rank=int(result['rank']),
+            gap_tolerance=self.gap_tolerance,
+            coefficient_bound=normalized.coefficient_scale.copy(),
+            coefficient_bound_active=result['bound_active'],
+            solver_status=result['status'],
+            reason=reason,
+        )
+        coefficients = normalized.to_caller_coefficients(result['coefficients'])
+        rotation = result['rotation']
+        translation = problem.optimal_translation(rotation, coefficients)
+        return Estimate(
+            rotation=rotation,
+            translation=translation,
+            coefficients=coefficients,
+            objective=problem.objective(rotation, translation, coefficients),
+            certificate=certificate,
+            solver=self.name,
+            solve_time_s=elapsed,
+        )
