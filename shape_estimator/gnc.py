@@ -1,0 +1,211 @@
+"""Shape#: outlier-robust shape reconstruction by graduated non-convexity (Yang & Carlone
+2020, Sec. 6, Algorithm 1 and Sec. 13 of the supplementary material), and a robust local
+baseline.
+
+Shape# minimizes the truncated least squares problem eq. (27),
+    sum_i rho_cbar(r_i) + alpha sum_k c_k,   rho_cbar(r) = min(r^2, cbar^2),
+through the GNC surrogate eq. (A33) with control parameter mu: it alternates the weighted
+least squares problem eq. (11) with fixed weights (the inner solver) and the closed-form
+weight update eq. (A40), increasing mu until the weights are binary.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .certificate import Certificate
+from .estimate import Estimate
+from .local import altern, refine
+from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis
+from .shape_star import ShapeStar
+from .solvers import estimate_from_normalized
+
+INNER_SOLVERS = ('local', 'shape_star')
+
+
+def gnc_weights(residuals_sq: np.ndarray, noise_bound_sq: float, mu: float) -> np.ndarray:
+    """The closed-form weight update eq. (A40) for the TLS surrogate eq. (A33)."""
+    lower = mu / (mu + 1.0) * noise_bound_sq
+    upper = (mu + 1.0) / mu * noise_bound_sq
+    weights = np.sqrt(noise_bound_sq * mu * (mu + 1.0) / np.maximum(residuals_sq, 1e-300)) - mu
+    weights = np.where(residuals_sq <= lower, 1.0, weights)
+    weights = np.where(residuals_sq >= upper, 0.0, weights)
+    return np.clip(weights, 0.0, 1.0)
+
+
+def initial_mu(residuals_sq: np.ndarray, noise_bound_sq: float) -> float:
+    """mu_0 = cbar^2 / (2 r_max^2 - cbar^2): the surrogate is convex over all residuals seen
+    (Yang et al., GNC, RA-L 2020). Large when every residual is already below cbar."""
+    denominator = 2.0 * float(np.max(residuals_sq)) - noise_bound_sq
+    return noise_bound_sq / denominator if denominator > 0 else 1e6
+
+
+def tls_objective(residuals_sq: np.ndarray, noise_bound_sq: float, prior: np.ndarray) -> float:
+    """eq. (27) without the lasso term, over the keypoints with nonzero prior weight."""
+    return float(np.sum(np.where(prior > 0, np.minimum(residuals_sq, noise_bound_sq), 0.0)))
+
+
+class ShapeSharp:
+    """Shape# (Algorithm 1): GNC-TLS around a weighted least squares solver, then Shape* on
+    the final weights, whose certificate is the one reported.
+
+    noise_bound: cbar of eq. (27), the largest inlier residual, in pixels.
+    inner_solver: 'local' (default; the first iteration is a certified Shape* solve, the
+    following ones a Levenberg-Marquardt polish warm-started from the previous iterate) or
+    'shape_star' (a Shape* solve at every iteration, as in the paper; slower).
+    mu_growth (1.4) and the initial mu follow the authors' GNC settings: mu_0 makes the
+    surrogate convex for the first residuals, and growth 1.4 trades speed against the risk of
+    freezing weights too early. Stops when the weights are binary and the TLS cost no longer
+    changes, or after max_iterations.
+    """
+
+    name = 'shape_sharp'
+
+    def __init__(self, basis, noise_bound: float, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
+                 inner_solver: str = 'local', mu_growth: float = 1.4, max_iterations: int = 100,
+                 tolerance: float = 1e-6, inlier_threshold: float = 0.5, **shape_star_options):
+        self.basis = validate_basis(basis)
+        if not (np.isfinite(noise_bound) and noise_bound > 0):
+            raise ProblemError('noise_bound', f'must be a positive number of pixels, got {noise_bound}')
+        if inner_solver not in INNER_SOLVERS:
+            raise ProblemError('inner_solver', f'unknown inner solver {inner_solver!r}; choose one of {INNER_SOLVERS}')
+        if not mu_growth > 1.0:
+            raise ProblemError('mu_growth', f'must be > 1, got {mu_growth}')
+        if max_iterations < 1:
+            raise ProblemError('max_iterations', 'must be >= 1')
+        if not 0.0 < inlier_threshold < 1.0:
+            raise ProblemError('inlier_threshold', 'must be in (0, 1)')
+        self.noise_bound = float(noise_bound)
+        self.inner_solver = inner_solver
+        self.mu_growth = float(mu_growth)
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+        self.inlier_threshold = float(inlier_threshold)
+        self.certifier = ShapeStar(self.basis, alpha=alpha, sx=sx, sy=sy, **shape_star_options)
+        self.alpha, self.sx, self.sy = self.certifier.alpha, self.certifier.sx, self.certifier.sy
+
+    def solve(self, keypoints, weights=None) -> Estimate:
+        problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
+        return self.solve_problem(problem)
+
+    def _inner(self, problem: ShapeProblem, gnc_weights_now, previous):
+        """Weighted least squares eq. (A37) with the current weights: (R, c, residuals^2)."""
+        weighted = ShapeProblem(problem.keypoints, problem.basis, problem.weights * gnc_weights_now,
+                                problem.alpha, problem.sx, problem.sy)
+        if self.inner_solver == 'shape_star' or previous is None:
+            estimate = self.certifier.solve_problem(weighted)
+            rotation, coefficients = estimate.rotation, estimate.coefficients
+        else:
+            normalized = NormalizedProblem.from_problem(weighted)
+            start_c = normalized.to_normalized_coefficients(previous[1])
+            local = refine(normalized, start_c, previous[0], upper=np.inf, max_iterations=30)
+            rotation, coefficients = local.rotation, normalized.to_caller_coefficients(local.coefficients)
+        translation = weighted.optimal_translation(rotation, coefficients)
+        residuals_sq = np.sum(problem.residuals(rotation, translation, coefficients) ** 2, axis=1)
+        return rotation, coefficients, residuals_sq
+
+    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+        start = time.perf_counter()
+        prior = problem.weights
+        noise_sq = self.noise_bound ** 2
+        weights = np.ones_like(prior)
+        state = None
+        mu = None
+        previous_cost = np.inf
+        iterations = 0
+        for iterations in range(1, self.max_iterations + 1):
+            try:
+                rotation, coefficients, residuals_sq = self._inner(problem, weights, state)
+            except ProblemError:
+                break   # too few keypoints keep weight: stop with the last iterate
+            state = (rotation, coefficients)
+            if mu is None:
+                mu = initial_mu(residuals_sq[prior > 0], noise_sq)
+            weights = gnc_weights(residuals_sq, noise_sq, mu)
+            cost = tls_objective(residuals_sq, noise_sq, prior)
+            binary = np.all(np.minimum(weights, 1.0 - weights) < 1e-6)
+            if binary and abs(previous_cost - cost) <= self.tolerance * max(cost, 1e-300):
+                break
+            previous_cost = cost
+            mu *= self.mu_growth
+        inliers = (weights > self.inlier_threshold) & (prior > 0)
+        final_weights = np.where(inliers, 1.0, 0.0)
+        return self._final_estimate(problem, final_weights, inliers, weights, iterations, state, start)
+
+    def _final_estimate(self, problem, final_weights, inliers, weights, iterations, state, start):
+        """Shape* on the final weights: its certificate is the one Shape# reports."""
+        extra = dict(inliers=inliers, weights=weights, iterations=iterations,
+                     inner_solver=self.inner_solver)
+        try:
+            final = ShapeProblem.create(problem.keypoints, problem.basis, problem.weights * final_weights,
+                                        problem.alpha, problem.sx, problem.sy)
+        except ProblemError as error:
+            if state is None:
+                raise
+            kept = problem.weights * weights if np.any(problem.weights * weights > 0) else problem.weights
+            normalized = NormalizedProblem.from_problem(ShapeProblem(
+                problem.keypoints, problem.basis, kept, problem.alpha, problem.sx, problem.sy))
+            return estimate_from_normalized(
+                normalized, normalized.to_normalized_coefficients(state[1]), state[0],
+                Certificate.none(f'too few inliers to certify ({error})'), self.name,
+                time.perf_counter() - start, **extra)
+        estimate = self.certifier.solve_problem(final)
+        return Estimate(rotation=estimate.rotation, translation=estimate.translation,
+                        coefficients=estimate.coefficients, objective=estimate.objective,
+                        certificate=estimate.certificate, solver=self.name,
+                        solve_time_s=time.perf_counter() - start, **extra)
+
+
+class RobustAltern:
+    """Baseline "Altern+Robust": Altern (alternating minimization from the mean shape) inside
+    iteratively reweighted least squares for the robust L1 cost sum_i r_i, with weights
+    1 / max(r_i, noise_bound) — the convex robust loss Zhou et al. (ref. [50]) use, here as
+    IRLS. Local and certifies nothing; inliers are the keypoints with r_i <= noise_bound."""
+
+    name = 'robust_altern'
+
+    def __init__(self, basis, noise_bound: float, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
+                 max_iterations: int = 30, tolerance: float = 1e-6):
+        self.basis = validate_basis(basis)
+        if not (np.isfinite(noise_bound) and noise_bound > 0):
+            raise ProblemError('noise_bound', f'must be a positive number of pixels, got {noise_bound}')
+        self.noise_bound = float(noise_bound)
+        self.alpha, self.sx, self.sy = float(alpha), float(sx), float(sy)
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+
+    def solve(self, keypoints, weights=None) -> Estimate:
+        problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
+        return self.solve_problem(problem)
+
+    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+        start = time.perf_counter()
+        irls = np.ones_like(problem.weights)
+        state = None
+        previous = np.inf
+        iterations = 0
+        for iterations in range(1, self.max_iterations + 1):
+            weighted = ShapeProblem(problem.keypoints, problem.basis, problem.weights * irls,
+                                    problem.alpha, problem.sx, problem.sy)
+            normalized = NormalizedProblem.from_problem(weighted)
+            if state is None:
+                local = altern(normalized, upper=np.inf)
+            else:
+                local = altern(normalized, normalized.to_normalized_coefficients(state[1]), state[0],
+                               upper=np.inf, max_iterations=20)
+            coefficients = normalized.to_caller_coefficients(local.coefficients)
+            state = (local.rotation, coefficients)
+            translation = weighted.optimal_translation(local.rotation, coefficients)
+            residuals = np.linalg.norm(problem.residuals(local.rotation, translation, coefficients), axis=1)
+            cost = float(np.sum(problem.weights * residuals))
+            irls = 1.0 / np.maximum(residuals, self.noise_bound)
+            if abs(previous - cost) <= self.tolerance * max(cost, 1e-300):
+                break
+            previous = cost
+        inliers = (residuals <= self.noise_bound) & (problem.weights > 0)
+        # Report in the last reweighted problem, so that outliers do not drag the translation.
+        return estimate_from_normalized(
+            normalized, local.coefficients, local.rotation,
+            Certificate.none('local solver: no certificate'), self.name, time.perf_counter() - start,
+            inliers=inliers, weights=irls / np.max(irls), iterations=iterations)
