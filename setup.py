@@ -31,7 +31,6 @@ setup(
     maintainer_email='maintainers@shape-estimator.invalid',
     description='Certifiably optimal, outlier-robust 3D pose and shape from 2D keypoints.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'shape_estimator_node = shape_estimator.node:main',
