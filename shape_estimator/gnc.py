@@ -17,7 +17,7 @@ import numpy as np
 from .certificate import Certificate
 from .estimate import Estimate
 from .local import altern, refine
-from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis
+from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .shape_star import ShapeStar
 from .solvers import estimate_from_normalized
 
@@ -150,7 +150,7 @@ class ShapeSharp:
                 normalized, normalized.to_normalized_coefficients(state[1]), state[0],
                 Certificate.none(f'too few inliers to certify ({error})'), self.name,
                 time.perf_counter() - start, **extra)
-        estimate = self.certifier.solve_problem(final)
+        estimate = self.certifier.solve_problem(final, initial_guess=state)
         return Estimate(rotation=estimate.rotation, translation=estimate.translation,
                         coefficients=estimate.coefficients, objective=estimate.objective,
                         certificate=estimate.certificate, solver=self.name,
@@ -171,7 +171,7 @@ class RobustAltern:
         if not (np.isfinite(noise_bound) and noise_bound > 0):
             raise ProblemError('noise_bound', f'must be a positive number of pixels, got {noise_bound}')
         self.noise_bound = float(noise_bound)
-        self.alpha, self.sx, self.sy = float(alpha), float(sx), float(sy)
+        self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
 

@@ -53,6 +53,24 @@ def validate_basis(basis) -> np.ndarray:
     return array
 
 
+def validate_parameters(alpha: float, sx: float, sy: float) -> tuple[float, float, float]:
+    """Check the lasso weight alpha >= 0 and the scales s_x, s_y > 0 of eq. (10)."""
+    values = {}
+    for name, value in (('alpha', alpha), ('sx', sx), ('sy', sy)):
+        try:
+            values[name] = float(value)
+        except (TypeError, ValueError):
+            raise ProblemError(name, f'must be a number, got {value!r}') from None
+        if not np.isfinite(values[name]):
+            raise ProblemError(name, 'must be finite')
+    if values['alpha'] < 0:
+        raise ProblemError('alpha', f'must be >= 0, got {alpha}')
+    for name in ('sx', 'sy'):
+        if values[name] <= 0:
+            raise ProblemError(name, f'weak-perspective scales must be > 0, got {values[name]}')
+    return values['alpha'], values['sx'], values['sy']
+
+
 def minimum_visible_keypoints(num_shapes: int) -> int:
     """Fewest keypoints with nonzero weight that determine the unknowns.
 
@@ -113,14 +131,8 @@ class ShapeProblem:
         spread = np.max(np.linalg.norm(visible_points - visible_points.mean(axis=0), axis=1))
         if spread <= 1e-9 * max(1.0, float(np.max(np.abs(visible_points)))):
             raise ProblemError('keypoints', 'all visible keypoints are at one point')
-        for name, value in (('alpha', alpha), ('sx', sx), ('sy', sy)):
-            if not np.isfinite(value):
-                raise ProblemError(name, 'must be finite')
-        if alpha < 0:
-            raise ProblemError('alpha', f'must be >= 0, got {alpha}')
-        if sx <= 0 or sy <= 0:
-            raise ProblemError('sx' if sx <= 0 else 'sy', 'weak-perspective scales must be > 0')
-        return cls(keypoints, basis, weights, float(alpha), float(sx), float(sy))
+        alpha, sx, sy = validate_parameters(alpha, sx, sy)
+        return cls(keypoints, basis, weights, alpha, sx, sy)
 
     def shape(self, coefficients) -> np.ndarray:
         """S = sum_k c_k B_k, (N, 3)."""

@@ -19,7 +19,7 @@ from .certificate import (Certificate, eigenvalue_ratio, moment_spectrum, numeri
                           relative_gap, round_moment_matrix)
 from .estimate import Estimate
 from .local import refine
-from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis
+from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .relaxation import MomentRelaxation
 
 # Coefficients within this fraction of the box edge count as touching the bound.
@@ -37,42 +37,46 @@ class ShapeStar:
 
     Parameters: ``alpha`` (lasso), ``sx``/``sy`` (eq. (10)), ``gap_tolerance`` (largest relative
     gap that counts as certified), ``eps`` and ``max_iters``/``time_limit_s`` (SCS accuracy
-    and limits), ``coefficient_bound`` (the box c_n <= bound of eq. (18), in units of the
-    Sec. 5.1 normalization), ``max_bound_expansions`` (how often the box is doubled when the
-    estimate touches it), ``polish`` (local refinement of the rounded point; it never raises
-    the objective and keeps the certificate valid), ``full_relaxation`` (Prop. 6 instead of 9).
+    and limits), ``refine_eps`` (a tighter SCS accuracy tried, warm-started, when the first
+    solve does not certify; 0 disables), ``coefficient_bound`` (the box c_n <= bound of
+    eq. (18), in units of the Sec. 5.1 normalization), ``max_bound_expansions`` (how often the
+    box is doubled when the estimate touches it), ``polish`` (local refinement of the rounded
+    point; it never raises the objective and keeps the certificate valid), ``full_relaxation``
+    (Prop. 6 instead of Prop. 9).
     """
 
     name = 'shape_star'
 
     def __init__(self, basis, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
-                 gap_tolerance: float = 1e-3, eps: float = 1e-8, max_iters: int = 20000,
-                 time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
+                 gap_tolerance: float = 1e-3, eps: float = 1e-8, refine_eps: float = 1e-10,
+                 max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
                  max_bound_expansions: int = 3, polish: bool = True, full_relaxation: bool = False):
         self.basis = validate_basis(basis)
+        self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
             raise ProblemError('gap_tolerance', f'must be in (0, 1), got {gap_tolerance}')
         if not 0 < eps < 1:
             raise ProblemError('eps', f'must be in (0, 1), got {eps}')
+        if not 0 <= refine_eps < 1:
+            raise ProblemError('refine_eps', f'must be in [0, 1), got {refine_eps}')
         if max_iters < 1:
             raise ProblemError('max_iters', 'must be >= 1')
         if not coefficient_bound > 0:
             raise ProblemError('coefficient_bound', 'must be > 0')
         if max_bound_expansions < 0:
             raise ProblemError('max_bound_expansions', 'must be >= 0')
-        ShapeProblem.create(np.zeros((self.basis.shape[1], 2)) + np.arange(self.basis.shape[1])[:, None],
-                            self.basis, alpha=alpha, sx=sx, sy=sy)   # validates alpha, sx, sy
-        self.alpha, self.sx, self.sy = float(alpha), float(sx), float(sy)
         self.gap_tolerance = float(gap_tolerance)
         self.coefficient_bound = float(coefficient_bound)
         self.max_bound_expansions = int(max_bound_expansions)
         self.polish = polish
         self.relaxation = moment_relaxation(self.basis.shape[0], bool(full_relaxation))
-        self._settings = dict(eps_abs=eps, eps_rel=eps, eps_infeas=1e-12, max_iters=int(max_iters),
-                              verbose=False)
+        common = dict(eps_infeas=1e-12, max_iters=int(max_iters), verbose=False)
         if time_limit_s > 0:
-            self._settings['time_limit_secs'] = float(time_limit_s)
-        self._scs = None
+            common['time_limit_secs'] = float(time_limit_s)
+        accuracies = [eps] + ([refine_eps] if 0 < refine_eps < eps else [])
+        self._stage_settings = [dict(common, eps_abs=a, eps_rel=a) for a in accuracies]
+        self._stages = [None] * len(accuracies)     # SCS workspaces, built on first use
+        self._last_dual = None
         self._lock = threading.Lock()
 
     def solve(self, keypoints, weights=None) -> Estimate:
@@ -80,36 +84,65 @@ class ShapeStar:
         problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
         return self.solve_problem(problem)
 
-    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+    def solve_problem(self, problem: ShapeProblem, initial_guess=None) -> Estimate:
+        """Solve a validated problem. ``initial_guess`` = (rotation, coefficients in caller units),
+        e.g. from a local solver or the previous frame, warm-starts SCS at its rank-one moment
+        vector; it changes the speed, never what is certified."""
         start = time.perf_counter()
         factor = self.coefficient_bound
         for expansion in range(self.max_bound_expansions + 1):
             normalized = NormalizedProblem.from_problem(problem, factor)
-            result = self._solve_normalized(normalized)
+            result = self._solve_normalized(normalized, initial_guess)
             if not result['bound_active'] or expansion == self.max_bound_expansions:
                 break
             factor *= 2.0
         return self._estimate(normalized, result, time.perf_counter() - start)
 
     # ------------------------------------------------------------------ internals
-    def _run_scs(self, q: np.ndarray) -> dict:
+    def _run_scs(self, stage: int, q: np.ndarray, warm=None) -> dict:
+        """Solve stage ``stage`` (an SCS workspace, whose factorization is re-used) with a new
+        objective. ``warm`` = (x, y, s) overrides the warm start (default: that workspace's
+        previous solution)."""
         with self._lock:
-            if self._scs is None:
+            if self._stages[stage] is None:
                 data = dict(A=self.relaxation.A, b=self.relaxation.b, c=q)
-                self._scs = scs.SCS(data, self.relaxation.cone, **self._settings)
+                self._stages[stage] = scs.SCS(data, self.relaxation.cone, **self._stage_settings[stage])
             else:
-                self._scs.update(c=q)
-            return self._scs.solve(warm_start=True)
+                self._stages[stage].update(c=q)
+            if warm is None:
+                return self._stages[stage].solve(warm_start=True)
+            return self._stages[stage].solve(warm_start=True, x=warm[0], y=warm[1], s=warm[2])
 
-    def _solve_normalized(self, normalized: NormalizedProblem) -> dict:
+    def _solve_normalized(self, normalized: NormalizedProblem, initial_guess=None) -> dict:
+        relaxation = self.relaxation
+        q = relaxation.objective_vector(normalized)
+        reference = float(q[0])
+        warm = None
+        if initial_guess is not None and self._last_dual is not None:
+            guess_c = np.clip(normalized.to_normalized_coefficients(initial_guess[1]), 0.0, 1.0)
+            x = relaxation.moment_vector(guess_c, initial_guess[0])
+            warm = (x, self._last_dual, relaxation.b - relaxation.A @ x)
+        best = None
+        for stage in range(len(self._stages)):
+            solution = self._run_scs(stage, q, warm)
+            if np.all(np.isfinite(solution['y'])):
+                self._last_dual = solution['y']
+            candidate = self._round_and_bound(normalized, q, solution)
+            best = candidate if best is None else _combine(best, candidate)
+            gap = relative_gap(best['value'], best['lower'], reference)
+            if gap <= self.gap_tolerance or best['bound_active']:
+                break
+            warm = (solution['x'], solution['y'], solution['s'])
+        best['q'] = q
+        return best
+
+    def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
+        """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""
         relaxation = self.relaxation
         K = normalized.num_shapes
-        q = relaxation.objective_vector(normalized)
-        solution = self._run_scs(q)
         status = str(solution['info'].get('status', 'unknown'))
-        dual = solution['y']
+        dual, primal = solution['y'], solution['x']
         lower = relaxation.valid_lower_bound(q, dual) if np.all(np.isfinite(dual)) else float('-inf')
-        primal = solution['x']
         if np.all(np.isfinite(primal)):
             values, vectors = moment_spectrum(relaxation.moment_matrix(primal))
             coefficients, rotation = round_moment_matrix(values, vectors, K)
@@ -128,7 +161,7 @@ class ShapeStar:
             outside = refine(normalized, coefficients, rotation, upper=np.inf, max_iterations=20)
             bound_active = bool(np.any(outside.coefficients > 1.0)
                                 and outside.objective < value - 1e-9 * max(value, q[0]))
-        return dict(q=q, lower=lower, status=status, coefficients=coefficients, rotation=rotation,
+        return dict(lower=lower, status=status, coefficients=coefficients, rotation=rotation,
                     value=value, ratio=ratio, rank=rank, bound_active=bound_active)
 
     def _estimate(self, normalized: NormalizedProblem, result: dict, elapsed: float) -> Estimate:
@@ -166,3 +199,11 @@ class ShapeStar:
             solver=self.name,
             solve_time_s=elapsed,
         )
+
+
+def _combine(first: dict, second: dict) -> dict:
+    """Two solves of the same relaxation: keep the larger valid bound and the better point."""
+    better = second if second['value'] < first['value'] else first
+    tighter = second if second['lower'] > first['lower'] else first
+    return dict(better, lower=tighter['lower'], status=tighter['status'],
+                ratio=second['ratio'], rank=second['rank'])

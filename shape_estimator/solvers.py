@@ -10,7 +10,7 @@ import numpy as np
 from .certificate import Certificate
 from .estimate import Estimate
 from .local import altern, refine
-from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis
+from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 
 
 class Altern:
@@ -23,7 +23,7 @@ class Altern:
     def __init__(self, basis, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
                  max_iterations: int = 200):
         self.basis = validate_basis(basis)
-        self.alpha, self.sx, self.sy = float(alpha), float(sx), float(sy)
+        self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         self.max_iterations = int(max_iterations)
 
     def solve(self, keypoints, weights=None) -> Estimate:
