@@ -5,7 +5,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .rotations import project_to_so3
 
 # Relative gaps are measured against max(f_hat, ABSOLUTE_GAP_FLOOR * f_0), where f_0 is the
 # objective of the zero shape (the data's weighted energy): eq. (24) divides by f_hat, which
@@ -78,13 +77,14 @@ def numerical_rank(values: np.ndarray, relative_tolerance: float = 1e-6) -> int:
     return int(np.count_nonzero(values > relative_tolerance * max(values[0], 1e-300)))
 
 
-def round_moment_matrix(values, vectors, num_shapes: int, upper: float = 1.0):
+def round_moment_matrix(values, vectors, relaxation, upper: float = 1.0):
     """Prop. 7, eq. (22): take the leading eigenvector v of the moment matrix scaled so that
-    v_0 = 1, clip its c entries to [0, upper] and project its r entries onto SO(3).
+    v_0 = 1, clip its c entries to [0, upper] and project its rotation entries onto SO(3).
     (The moment-form counterpart of the null vector of S_0 in the SOS form.)"""
     v = vectors[:, 0] * np.sqrt(max(values[0], 0.0))
     if abs(v[0]) > 1e-12:
         v = v / v[0]
+    num_shapes = relaxation.num_shapes
     coefficients = np.clip(v[1:1 + num_shapes], 0.0, upper)
-    rotation = project_to_so3(v[1 + num_shapes:10 + num_shapes].reshape(3, 3, order='F'))
+    rotation = relaxation.rotation_from_entries(v[1 + num_shapes:1 + num_shapes + relaxation.num_rotation_vars])
     return coefficients, rotation

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .problem import NormalizedProblem
+from .rotations import project_to_so3, rotation_from_two_rows
 
 Monomial = tuple  # sorted tuple of variable indices (with repetition); () is the constant 1
 
@@ -51,20 +52,50 @@ def so3_constraints(num_shapes: int) -> list[list[tuple[float, Monomial]]]:
     return polys
 
 
+def stiefel_constraints(num_shapes: int) -> list[list[tuple[float, Monomial]]]:
+    """Orthonormality of the first two rows of R: 1 - ||R_1.||^2, 1 - ||R_2.||^2, R_1. . R_2.
+
+    With the weak-perspective projection Pi = [[s_x, 0, 0], [0, s_y, 0]] the objective (12)
+    involves only these two rows, and every orthonormal pair completes to a unique rotation
+    (third row = cross product), so min over SO(3) equals min over this Stiefel manifold.
+    Variables: entries (0,0), (1,0), (0,1), (1,1), (0,2), (1,2) of R, i.e. vec(R) without row 3.
+    """
+    first = [num_shapes + 2 * b for b in range(3)]
+    second = [num_shapes + 2 * b + 1 for b in range(3)]
+
+    def sq(a, b):
+        return tuple(sorted((a, b)))
+
+    return [[(1.0, ())] + [(-1.0, sq(a, a)) for a in first],
+            [(1.0, ())] + [(-1.0, sq(a, a)) for a in second],
+            [(1.0, sq(a, b)) for a, b in zip(first, second)]]
+
+
 def _times(u: Monomial, v: Monomial) -> Monomial:
     return tuple(sorted(u + v))
 
 
 class MomentRelaxation:
-    """Conic data of the order-2 moment relaxation (reduced: Prop. 9, full: Prop. 6)."""
+    """Conic data of the order-2 moment relaxation (reduced: Prop. 9, full: Prop. 6).
 
-    def __init__(self, num_shapes: int, full: bool = False):
+    ``stiefel=True`` (reduced only) relaxes over the first two rows of R instead of all of
+    vec(R) (see stiefel_constraints): moment basis [1, c, r', c (x) r'] of size 7K + 7 with
+    r' the 6 entries of those rows; the same problem, a smaller SDP.
+    """
+
+    def __init__(self, num_shapes: int, full: bool = False, stiefel: bool = False):
         if num_shapes < 1:
             raise ValueError('num_shapes must be >= 1')
+        if full and stiefel:
+            raise ValueError('the Stiefel variant exists for the reduced relaxation only')
         self.num_shapes = K = num_shapes
         self.full = full
+        self.stiefel = stiefel
+        # Which entries of vec(R) (column-major) are variables: all 9, or rows 1 and 2.
+        self.rotation_entries = [j for j in range(9) if not (stiefel and j % 3 == 2)]
+        self.num_rotation_vars = R_vars = len(self.rotation_entries)
         c_vars = list(range(K))
-        r_vars = list(range(K, K + 9))
+        r_vars = list(range(K, K + R_vars))
         if full:
             variables = c_vars + r_vars
             degree2 = [tuple(p) for p in itertools.combinations_with_replacement(variables, 2)]
@@ -101,7 +132,7 @@ class MomentRelaxation:
                                     (id_matrix(self.localizing_basis, (k, k)), -1.0)])
         equality_rows = []
         for u in self.multiplier_basis:
-            for poly in so3_constraints(K):
+            for poly in (stiefel_constraints(K) if stiefel else so3_constraints(K)):
                 equality_rows.append([(mono_id(_times(u, m)), coef) for coef, m in poly])
         missing = [m for m in self.monomials if self.index[m] not in in_moment_matrix]
         if missing:  # the residual folding of the lower bound needs every moment in M
@@ -140,7 +171,7 @@ class MomentRelaxation:
 
         # Monomial table for evaluating the rank-one moment vector of a point.
         width = max(len(m) for m in self.monomials)
-        pad = K + 9  # index of an extra entry equal to 1
+        pad = K + R_vars  # index of an extra entry equal to 1
         self._monomial_vars = np.array([list(m) + [pad] * (width - len(m)) for m in self.monomials])
 
     # ------------------------------------------------------------------ bounds on feasible moments
@@ -158,6 +189,8 @@ class MomentRelaxation:
         K = self.num_shapes
         if self.full:
             return 13.0 + 4.0 * K + K * (K + 1) / 2.0
+        if self.stiefel:  # the same argument with sum_j y(u r_j^2) = 2 y(u)
+            return 3.0 * K + 3.0
         return 4.0 * K + 4.0
 
     @property
@@ -168,13 +201,20 @@ class MomentRelaxation:
         (y(c_k)^2 <= y(c_k^2) <= 1 from M >= 0). Full, basis [x]_1: each gains
         sum_l y(c_k c_l^2) <= K or sum_l y(c_l^2 - c_k^2 c_l^2) <= K, so 4 + K.
         """
+        if self.stiefel:
+            return 3.0
         return 4.0 + (self.num_shapes if self.full else 0.0)
 
     # ------------------------------------------------------------------ data-dependent objective
     def _objective_ids(self):
         if self._objective_ids_cache is None:
             K = self.num_shapes
-            lifted = [self.index[(k, K + j)] for k in range(K) for j in range(9)]   # y = c (x) r
+            position = {j: i for i, j in enumerate(self.rotation_entries)}
+            # y = c (x) vec(R); entries of R that are not variables (row 3, Stiefel) carry zero
+            # objective coefficients because Pi has a zero third column; map them to y_0 = 1
+            # with the (zero) coefficient.
+            lifted = [self.index[(k, K + position[j])] if j in position else 0
+                      for k in range(K) for j in range(9)]
             pairs = np.array([[self.index[_times(self.monomials[a], self.monomials[b])] for b in lifted]
                               for a in lifted])
             coeff_ids = np.array([self.index[(k,)] for k in range(K)])
@@ -206,8 +246,16 @@ class MomentRelaxation:
     # ------------------------------------------------------------------ moments of a point
     def moment_vector(self, coefficients, rotation) -> np.ndarray:
         """The rank-one moment vector m(x) of the point x = (c, vec(R))."""
-        x = np.concatenate([np.asarray(coefficients, float), np.asarray(rotation, float).reshape(9, order='F'), [1.0]])
+        entries = np.asarray(rotation, float).reshape(9, order='F')[self.rotation_entries]
+        x = np.concatenate([np.asarray(coefficients, float), entries, [1.0]])
         return np.prod(x[self._monomial_vars], axis=1)
+
+    def rotation_from_entries(self, entries) -> np.ndarray:
+        """The rotation nearest to the rotation entries of a moment vector (Prop. 7's proj_h)."""
+        entries = np.asarray(entries, dtype=float)
+        if self.stiefel:
+            return rotation_from_two_rows(entries.reshape(2, 3, order='F'))
+        return project_to_so3(entries.reshape(3, 3, order='F'))
 
     def moment_matrix(self, y) -> np.ndarray:
         return np.asarray(y)[self.moment_ids]

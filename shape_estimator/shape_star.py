@@ -26,10 +26,21 @@ from .relaxation import MomentRelaxation
 BOUND_CONTACT = 1e-4
 
 
+RELAXATIONS = ('stiefel', 'reduced', 'full')
+
+
 @functools.lru_cache(maxsize=16)
-def moment_relaxation(num_shapes: int, full: bool = False) -> MomentRelaxation:
-    """The data-independent conic structure, built once per (K, full) and shared."""
-    return MomentRelaxation(num_shapes, full)
+def moment_relaxation(num_shapes: int, relaxation: str = 'stiefel') -> MomentRelaxation:
+    """The data-independent conic structure, built once per (K, relaxation) and shared.
+
+    'reduced': Prop. 9 verbatim (basis [1, c, r, c (x) r] over vec(R), size 10K + 10);
+    'stiefel': the same basis reduction over the two rows of R that weak perspective sees
+    (size 7K + 7, see relaxation.stiefel_constraints): the same problem, about 5x faster here;
+    'full': Prop. 6 (basis [x]_2), for validation.
+    """
+    if relaxation not in RELAXATIONS:
+        raise ProblemError('relaxation', f'unknown relaxation {relaxation!r}; choose one of {RELAXATIONS}')
+    return MomentRelaxation(num_shapes, full=relaxation == 'full', stiefel=relaxation == 'stiefel')
 
 
 class ShapeStar:
@@ -41,8 +52,9 @@ class ShapeStar:
     solve does not certify; 0 disables), ``coefficient_bound`` (the box c_n <= bound of
     eq. (18), in units of the Sec. 5.1 normalization), ``max_bound_expansions`` (how often the
     box is doubled when the estimate touches it), ``polish`` (local refinement of the rounded
-    point; it never raises the objective and keeps the certificate valid), ``full_relaxation``
-    (Prop. 6 instead of Prop. 9).
+    point; it never raises the objective and keeps the certificate valid), ``relaxation``
+    ('stiefel' by default, 'reduced' for Prop. 9 verbatim, 'full' for Prop. 6; see
+    moment_relaxation).
     """
 
     name = 'shape_star'
@@ -50,7 +62,7 @@ class ShapeStar:
     def __init__(self, basis, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
                  gap_tolerance: float = 1e-3, eps: float = 1e-8, refine_eps: float = 1e-10,
                  max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
-                 max_bound_expansions: int = 3, polish: bool = True, full_relaxation: bool = False):
+                 max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel'):
         self.basis = validate_basis(basis)
         self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
@@ -69,7 +81,7 @@ class ShapeStar:
         self.coefficient_bound = float(coefficient_bound)
         self.max_bound_expansions = int(max_bound_expansions)
         self.polish = polish
-        self.relaxation = moment_relaxation(self.basis.shape[0], bool(full_relaxation))
+        self.relaxation = moment_relaxation(self.basis.shape[0], relaxation)
         common = dict(eps_infeas=1e-12, max_iters=int(max_iters), verbose=False)
         if time_limit_s > 0:
             common['time_limit_secs'] = float(time_limit_s)
@@ -145,7 +157,7 @@ class ShapeStar:
         lower = relaxation.valid_lower_bound(q, dual) if np.all(np.isfinite(dual)) else float('-inf')
         if np.all(np.isfinite(primal)):
             values, vectors = moment_spectrum(relaxation.moment_matrix(primal))
-            coefficients, rotation = round_moment_matrix(values, vectors, K)
+            coefficients, rotation = round_moment_matrix(values, vectors, relaxation)
             ratio, rank = eigenvalue_ratio(values), numerical_rank(values)
         else:
             coefficients, rotation = np.zeros(K), np.eye(3)
