@@ -1,5 +1,6 @@
-"""The moment relaxation's data-independent structure (Prop. 9 reduced, Prop. 6 full), its
-objective vector, and the lower bound that must be valid for any dual vector."""
+"""The moment relaxation's data-independent structure (Prop. 9 reduced, its Stiefel variant
+over the two rows of R weak perspective sees, Prop. 6 full), its objective vector, and the
+lower bound that must be valid for any dual vector."""
 from math import comb
 
 import numpy as np
@@ -22,9 +23,22 @@ def _problem(num_shapes, seed, num_points=15, alpha=0.2, sx=1.2, sy=0.9):
     return NormalizedProblem.from_problem(problem)
 
 
-def _reduced_basis_vector(coefficients, rotation):
-    """m2(x) = [1, c, r, c (x) r] of Prop. 9, r = vec(R) column-major."""
+VARIANTS = {'reduced': dict(), 'stiefel': dict(stiefel=True), 'full': dict(full=True)}
+
+
+def _relaxation(num_shapes, variant):
+    return MomentRelaxation(num_shapes, **VARIANTS[variant])
+
+
+def _rotation_variables(rotation, variant):
+    """vec(R) column-major (Prop. 9), or its first two rows only (the Stiefel variant)."""
     r = rotation.reshape(9, order='F')
+    return r[[j for j in range(9) if j % 3 != 2]] if variant == 'stiefel' else r
+
+
+def _reduced_basis_vector(coefficients, rotation, variant='reduced'):
+    """m2(x) = [1, c, r, c (x) r] of Prop. 9 (r of the variant)."""
+    r = _rotation_variables(rotation, variant)
     return np.concatenate([[1.0], coefficients, r, np.kron(coefficients, r)])
 
 
@@ -44,6 +58,16 @@ def test_reduced_sizes_match_prop_9(num_shapes):
     assert relaxation.num_equalities == 15 * comb(num_shapes + 2, 2) + 1
     assert relaxation.A.shape == (relaxation.num_equalities
                                   + sum(n * (n + 1) // 2 for n in relaxation.psd_sizes), relaxation.num_moments)
+
+
+@pytest.mark.parametrize('num_shapes', [1, 2, 5, 10])
+def test_stiefel_sizes(num_shapes):
+    """Basis [1, c, r', c (x) r'] over the 6 entries r' of the first two rows of R: 7K + 7;
+    moments c^a r'^b with |a|, |b| <= 2: 28 (1 + K + K(K+1)/2); 3 Stiefel equalities."""
+    relaxation = MomentRelaxation(num_shapes, stiefel=True)
+    assert relaxation.num_moments == 28 * (1 + num_shapes + num_shapes * (num_shapes + 1) // 2)
+    assert relaxation.psd_sizes == [7 * num_shapes + 7] + [7] * (2 * num_shapes)
+    assert relaxation.num_equalities == 3 * comb(num_shapes + 2, 2) + 1
 
 
 @pytest.mark.parametrize('num_shapes', [1, 2, 5])
@@ -74,10 +98,10 @@ def test_so3_constraints_vanish_exactly_on_rotations():
     assert max(abs(sum(coef * np.prod(x[list(m)]) for coef, m in poly)) for poly in so3_constraints(2)) > 0.1
 
 
-@pytest.mark.parametrize('full', [False, True])
+@pytest.mark.parametrize('variant', sorted(VARIANTS))
 @pytest.mark.parametrize('num_shapes', [1, 3, 5])
-def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, full):
-    relaxation = MomentRelaxation(num_shapes, full=full)
+def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, variant):
+    relaxation = _relaxation(num_shapes, variant)
     rng = np.random.default_rng(num_shapes)
     normalized = _problem(num_shapes, seed=num_shapes)
     q = relaxation.objective_vector(normalized)
@@ -88,28 +112,34 @@ def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, full):
         assert value == pytest.approx(expected, rel=1e-12, abs=1e-14 * abs(q).max())
 
 
+@pytest.mark.parametrize('variant', ['reduced', 'stiefel'])
 @pytest.mark.parametrize('num_shapes', [1, 4])
-def test_rank_one_moments_are_feasible_and_the_blocks_are_the_right_outer_products(num_shapes):
+def test_rank_one_moments_are_feasible_and_the_blocks_are_the_right_outer_products(num_shapes, variant):
     """For 0 <= c <= 1 and R in SO(3): the equalities hold, M = m2 m2^T, and the localizing
     matrices are c_k [1, r][1, r]^T and (1 - c_k^2) [1, r][1, r]^T."""
-    relaxation = MomentRelaxation(num_shapes)
+    relaxation = _relaxation(num_shapes, variant)
     rng = np.random.default_rng(7)
     coefficients, rotation = rng.uniform(0, 1, num_shapes), random_rotation(rng)
     y = relaxation.moment_vector(coefficients, rotation)
     equalities, matrices = _svec_blocks(relaxation, y)
     np.testing.assert_allclose(equalities, 0.0, atol=1e-13)
-    m2 = _reduced_basis_vector(coefficients, rotation)
+    m2 = _reduced_basis_vector(coefficients, rotation, variant)
     np.testing.assert_allclose(matrices[0], np.outer(m2, m2), atol=1e-13)
     np.testing.assert_allclose(relaxation.moment_matrix(y), np.outer(m2, m2), atol=1e-13)
-    b1 = np.concatenate([[1.0], rotation.reshape(9, order='F')])
+    b1 = np.concatenate([[1.0], _rotation_variables(rotation, variant)])
     for k in range(num_shapes):
         np.testing.assert_allclose(matrices[1 + k], coefficients[k] * np.outer(b1, b1), atol=1e-13)
         np.testing.assert_allclose(matrices[1 + num_shapes + k], (1 - coefficients[k] ** 2) * np.outer(b1, b1),
                                    atol=1e-13)
-    # tr M(y) reaches its bound 4K + 4 when every c_k = 1
+    # the trace bounds are reached when every c_k = 1 (tr M) or c_k = 1 (tr L(c_k))
     y_top = relaxation.moment_vector(np.ones(num_shapes), rotation)
-    assert np.trace(relaxation.moment_matrix(y_top)) == pytest.approx(relaxation.moment_trace_bound, rel=1e-12)
-    assert np.trace(relaxation.moment_matrix(y)) <= relaxation.moment_trace_bound
+    _, top = _svec_blocks(relaxation, y_top)
+    assert np.trace(top[0]) == pytest.approx(relaxation.moment_trace_bound, rel=1e-12)
+    assert np.trace(top[1]) == pytest.approx(relaxation.localizing_trace_bound, rel=1e-12)
+    assert np.trace(matrices[0]) <= relaxation.moment_trace_bound
+    # rounding's projection recovers the rotation from its entries (Prop. 7, proj_h)
+    np.testing.assert_allclose(relaxation.rotation_from_entries(_rotation_variables(rotation, variant)), rotation,
+                               atol=1e-12)
 
 
 def test_full_rank_one_moments_are_feasible_within_trace_bounds():
@@ -124,11 +154,11 @@ def test_full_rank_one_moments_are_feasible_within_trace_bounds():
         assert max(np.trace(m) for m in matrices[1:]) <= relaxation.localizing_trace_bound + 1e-12
 
 
-@pytest.mark.parametrize('full', [False, True])
-def test_lower_bound_is_valid_for_arbitrary_dual_vectors(full):
+@pytest.mark.parametrize('variant', sorted(VARIANTS))
+def test_lower_bound_is_valid_for_arbitrary_dual_vectors(variant):
     """valid_lower_bound(q, d) <= q . m(x) for feasible points x and ANY d (random, huge, zero)."""
     num_shapes = 2
-    relaxation = MomentRelaxation(num_shapes, full=full)
+    relaxation = _relaxation(num_shapes, variant)
     rng = np.random.default_rng(9)
     q = relaxation.objective_vector(_problem(num_shapes, seed=10))
     points = [(rng.uniform(0, 1, num_shapes), random_rotation(rng)) for _ in range(30)]
@@ -142,11 +172,11 @@ def test_lower_bound_is_valid_for_arbitrary_dual_vectors(full):
         assert bound <= values.min() + 1e-10 * abs(bound), (bound, values.min())
 
 
-@pytest.fixture(scope='module', params=[False, True], ids=['reduced', 'full'])
+@pytest.fixture(scope='module', params=sorted(VARIANTS))
 def converged(request):
     """A K = 2 problem solved accurately by SCS, and the best point a local multistart finds in
     the box 0 <= c_n <= 1 (an upper bound on the relaxation's value)."""
-    relaxation = MomentRelaxation(2, full=request.param)
+    relaxation = _relaxation(2, request.param)
     normalized = _problem(2, seed=11, num_points=30, alpha=0.0)
     q = relaxation.objective_vector(normalized)
     solver = scs.SCS(dict(A=relaxation.A, b=relaxation.b, c=q), relaxation.cone,
