@@ -99,13 +99,43 @@ def _jacobian(problem: NormalizedProblem, coefficients, rotation):
     return residuals.ravel(), jac
 
 
+def _bounded_damped_step(gram, gradient, lower, upper):
+    """argmin_d 0.5 d^T G d + g . d subject to lower <= d <= upper, G positive definite, by a
+    primal active set: free variables solve the reduced Newton system, variables that leave
+    their box are fixed at the violated bound, and a fixed one is released when its
+    multiplier says the objective decreases inside the box. Small dimension (3 + K)."""
+    n = len(gradient)
+    fixed = np.zeros(n, dtype=bool)
+    step = np.zeros(n)
+    for _ in range(4 * n + 4):
+        free = ~fixed
+        step_free = np.linalg.solve(gram[np.ix_(free, free)],
+                                    -(gradient[free] + gram[np.ix_(free, fixed)] @ step[fixed]))
+        candidate = step.copy()
+        candidate[free] = step_free
+        violated = free & ((candidate < lower - 1e-15) | (candidate > upper + 1e-15))
+        if np.any(violated):
+            step = np.clip(candidate, lower, upper)
+            step[free & ~violated] = candidate[free & ~violated]
+            fixed |= violated
+            continue
+        step = candidate
+        multiplier = gram @ step + gradient
+        # At a lower bound the multiplier must be >= 0, at an upper bound <= 0.
+        release = fixed & (((step <= lower) & (multiplier < -1e-14)) | ((step >= upper) & (multiplier > 1e-14)))
+        if not np.any(release):
+            return step
+        fixed &= ~release
+    return np.clip(step, lower, upper)
+
+
 def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
            max_iterations: int = 100, tolerance: float = 1e-14) -> LocalSolution:
     """Levenberg-Marquardt on SO(3) x [0, upper]^K from a starting point; never increases f_n.
 
-    Each step solves the bounded damped least squares
-        min ||e + J d||^2 + a . d + lam ||d||^2   (a = lasso gradient), lower <= d_c <= upper - c
-    with the linear term folded into the damping rows.
+    Each step solves the bounded damped Gauss-Newton problem
+        min ||e + J d||^2 + a . d + lam ||d||^2   (a = lasso gradient), -c <= d_c <= upper - c
+    with the perturbation R <- exp([d_omega]_x) R.
     """
     K = problem.num_shapes
     c = np.clip(np.asarray(coefficients, float), 0.0, upper)
@@ -115,15 +145,14 @@ def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
     upper_c = np.broadcast_to(np.asarray(upper, float), (K,))
     damping = 1e-6
     iterations = 0
+    residuals, jac = _jacobian(problem, c, R)
     for iterations in range(1, max_iterations + 1):
-        residuals, jac = _jacobian(problem, c, R)
-        scale = np.sqrt(damping * max(np.max(np.sum(jac ** 2, axis=0)), 1e-300))
-        system = np.vstack([jac, scale * np.eye(3 + K)])
-        rhs = -np.concatenate([residuals, linear / (2.0 * scale)])
+        gram = jac.T @ jac
+        gram_scale = max(float(np.max(np.diag(gram))), 1e-300)
+        gradient = jac.T @ residuals + linear / 2.0
         lower = np.concatenate([np.full(3, -np.inf), -c])
         upper_step = np.concatenate([np.full(3, np.inf), upper_c - c])
-        step = lsq_linear(system, rhs, bounds=(lower, np.maximum(upper_step, lower + 1e-300)),
-                          method='bvls').x
+        step = _bounded_damped_step(gram + damping * gram_scale * np.eye(3 + K), gradient, lower, upper_step)
         c_new = np.clip(c + step[3:], 0.0, upper_c)
         R_new = exp_so3(step[:3]) @ R
         value_new = problem.objective(R_new, c_new)
@@ -133,6 +162,7 @@ def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
             damping = max(damping / 10.0, 1e-12)
             if improvement <= tolerance * max(value, 1e-300) or np.linalg.norm(step) < 1e-13:
                 break
+            residuals, jac = _jacobian(problem, c, R)
         else:
             damping *= 10.0
             if damping > 1e8:
