@@ -224,6 +224,7 @@ def test_coefficients_beyond_the_normalization_bound(name, make, options):
             coefficient_error, rotation_error = _errors(estimate, synthetic)
             assert estimate.objective <= truth * (1 + 1e-9), label
             assert rotation_error <= ROTATION_TOLERANCE_DEG, (label, rotation_error)
+            assert coefficient_error <= COEFFICIENT_TOLERANCE * max(1.0, np.max(synthetic.coefficients)), label
     if name.startswith('dominant'):
         assert exceeded >= 2   # the case does what it says: the true coefficient leaves the box
 
