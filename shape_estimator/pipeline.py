@@ -1,0 +1,323 @@
+"""From detections to pose and shape estimates: everything the node and the offline
+evaluation share, free of ROS.
+
+Per detection: find the category's model, check the keypoints against it, map detector
+scores to the weights w_i of eq. (11), require enough visible keypoints, run the solver
+built once per category (``shape_estimator.solvers.make_solver``; Shape* keeps its SCS
+workspace between frames), then turn the weak-perspective estimate into a pose
+(``shape_estimator.camera``: metric with intrinsics, image-plane without).
+
+Coefficients are reported in one of two conventions (``coefficient_output``):
+- 'normalized' (default, for exemplar models whose metric shape is a convex combination of
+  the basis shapes): c / s with s = sum_k c_k, which sum to 1; the weak-perspective scale s
+  (pixels per model unit, in units of f_x) is reported separately, and with intrinsics the
+  depth is about f_x / s;
+- 'weak_perspective': the solver's c of eq. (11) as estimated (scale included).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Mapping
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .camera import Intrinsics, MetricPose, image_plane_pose, metric_pose
+from .detections import Detection, Frame
+from .estimate import Estimate
+from .problem import ProblemError, minimum_visible_keypoints
+from .solvers import SOLVERS, make_solver
+
+# Detector score -> weight of eq. (11), applied to the keypoints whose score exceeds the threshold.
+SCORE_TO_WEIGHT = {
+    'binary': lambda scores: np.ones_like(scores),
+    'linear': lambda scores: scores,
+    'squared': lambda scores: scores ** 2,
+}
+COEFFICIENT_OUTPUTS = ('normalized', 'weak_perspective')
+# Metric poses are published in metres (REP-103); models in other units are converted.
+METRES_PER_UNIT = {'m': 1.0, 'cm': 0.01, 'mm': 0.001}
+# Which options each solver takes: noise_bound only where there is an outlier model,
+# gap_tolerance only where there is a certificate.
+ROBUST_SOLVERS = frozenset({'shape_sharp', 'robust_altern', 'bnb_l1'})
+CERTIFIABLE_SOLVERS = frozenset({'shape_star', 'shape_sharp'})
+
+
+def load_models(categories, model_files) -> dict:
+    """{category: BasisModel} from parallel lists; relative paths are resolved against the package
+    share directory. Raises ProblemError naming the category and file."""
+    from .models import load_model
+    from .resources import resolve_share_path
+    categories, model_files = list(categories), list(model_files)
+    if not categories:
+        raise ProblemError('categories', 'is empty: at least one category with a model file is needed')
+    if len(categories) != len(model_files):
+        raise ProblemError('model_files', f'{len(model_files)} files for {len(categories)} categories; '
+                           'the lists must have the same length')
+    duplicates = sorted({c for c in categories if categories.count(c) > 1})
+    if duplicates:
+        raise ProblemError('categories', f'listed more than once: {", ".join(duplicates)}')
+    models = {}
+    for category, path in zip(categories, model_files):
+        if not str(category).strip():
+            raise ProblemError('categories', 'contains an empty name')
+        try:
+            models[category] = load_model(resolve_share_path(path))
+        except (OSError, ValueError) as error:   # ResourceError, ModelError, unreadable files
+            raise ProblemError('model_files', f'model of {category!r} ({path}): {error}') from None
+    return models
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of :class:`EstimationPipeline`. Call :meth:`validate` (the pipeline does)."""
+
+    solver: str = 'shape_sharp'
+    noise_bound: float = 10.0            # pixels: cbar of eq. (27), robust solvers only
+    alpha: float = 0.0                   # lasso weight of eq. (11)
+    gap_tolerance: float = 1e-3          # relative gap eq. (24) that counts as certified
+    score_threshold: float = 0.0         # keypoints with score <= threshold get weight 0
+    score_to_weight: str = 'binary'      # a key of SCORE_TO_WEIGHT
+    min_visible_keypoints: int = 0       # 0: the least that determines the unknowns
+    max_pixel_coordinate: float = 1e5    # |u|, |v| above this are rejected as nonsense
+    coefficient_output: str = 'normalized'
+    intrinsics: Intrinsics | None = None
+    solver_options: tuple = ()           # extra (name, value) pairs passed to the solver as is
+
+    def validate(self) -> 'PipelineConfig':
+        if self.solver not in SOLVERS:
+            raise ProblemError('solver', f'unknown solver {self.solver!r}; choose one of {", ".join(sorted(SOLVERS))}')
+        if not (np.isfinite(self.noise_bound) and self.noise_bound > 0):
+            raise ProblemError('noise_bound', f'must be a positive number of pixels, got {self.noise_bound}')
+        if not (np.isfinite(self.alpha) and self.alpha >= 0):
+            raise ProblemError('alpha', f'must be >= 0, got {self.alpha}')
+        if not 0 < self.gap_tolerance < 1:
+            raise ProblemError('gap_tolerance', f'must be in (0, 1), got {self.gap_tolerance}')
+        if not (np.isfinite(self.score_threshold) and self.score_threshold >= 0):
+            raise ProblemError('score_threshold', f'must be >= 0, got {self.score_threshold}')
+        if self.score_to_weight not in SCORE_TO_WEIGHT:
+            raise ProblemError('score_to_weight', f'unknown mapping {self.score_to_weight!r}; '
+                               f'choose one of {", ".join(SCORE_TO_WEIGHT)}')
+        if self.min_visible_keypoints < 0:
+            raise ProblemError('min_visible_keypoints', f'must be >= 0, got {self.min_visible_keypoints}')
+        if not self.max_pixel_coordinate > 0:
+            raise ProblemError('max_pixel_coordinate', f'must be > 0, got {self.max_pixel_coordinate}')
+        if self.coefficient_output not in COEFFICIENT_OUTPUTS:
+            raise ProblemError('coefficient_output', f'unknown convention {self.coefficient_output!r}; '
+                               f'choose one of {", ".join(COEFFICIENT_OUTPUTS)}')
+        return self
+
+    def solver_arguments(self) -> dict:
+        """Keyword arguments for make_solver(self.solver, basis, ...)."""
+        sx, sy = self.intrinsics.weak_perspective_scales if self.intrinsics else (1.0, 1.0)
+        arguments = dict(alpha=self.alpha, sx=sx, sy=sy)
+        if self.solver in ROBUST_SOLVERS:
+            arguments['noise_bound'] = self.noise_bound
+        if self.solver in CERTIFIABLE_SOLVERS:
+            arguments['gap_tolerance'] = self.gap_tolerance
+        arguments.update(dict(self.solver_options))
+        return arguments
+
+
+@dataclass(frozen=True)
+class DetectionResult:
+    """The outcome for one detection: an estimate, or an error message saying why not.
+
+    position (3,) and quaternion (x, y, z, w): model -> camera optical frame. With intrinsics
+    (``metric``) the position is in metres (model units for a 'unitless' model; ``units`` says
+    which); without, position = (t_u, t_v, 0) in pixels, see shape_estimator.camera.
+    keypoints_camera (N, 3): the reconstructed model keypoints in that frame and those units.
+    coefficients: in ``coefficient_output``'s convention; scale: s = sum of the
+    weak-perspective coefficients (pixels per model unit); depth: position z (NaN if not metric).
+    """
+
+    index: int
+    category: str
+    solver: str
+    error: str = ''
+    estimate: Estimate | None = None
+    position: np.ndarray | None = None
+    quaternion: np.ndarray | None = None
+    keypoints_camera: np.ndarray | None = None
+    coefficients: np.ndarray | None = None
+    scale: float = float('nan')
+    metric: bool = False
+    units: str = ''
+    perspective: MetricPose | None = None
+    visible: int = 0
+    inliers: int = 0
+    solve_ms: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.error
+
+    @property
+    def certified(self) -> bool:
+        return self.ok and bool(self.estimate.certificate.certified)
+
+    @property
+    def depth(self) -> float:
+        return float(self.position[2]) if self.metric else float('nan')
+
+    @property
+    def rotation(self) -> np.ndarray | None:
+        return None if self.quaternion is None else Rotation.from_quat(self.quaternion).as_matrix()
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    stamp_ns: int | None
+    frame_id: str
+    results: list = field(default_factory=list)
+    process_ms: float = 0.0
+
+
+class EstimationPipeline:
+    """Models per category, one solver per category (re-used across frames), the settings.
+
+    ``models``: {category: BasisModel} (shapes (K, N, 3), edges, keypoint_names, units).
+    ``previous``: a pipeline whose solvers are re-used where the model object and the solver
+    arguments are unchanged (so that a parameter change does not rebuild Shape*'s workspace).
+    Construction validates everything and raises ProblemError(field, ...) on bad settings.
+    """
+
+    def __init__(self, models: Mapping, config: PipelineConfig, previous: 'EstimationPipeline | None' = None):
+        if not models:
+            raise ProblemError('categories', 'at least one category with a model is needed')
+        self.config = config.validate()
+        self.models = dict(models)
+        arguments = config.solver_arguments()
+        key = (config.solver, tuple(sorted((name, repr(value)) for name, value in arguments.items())))
+        self._solvers = {}
+        for category, model in self.models.items():
+            reused = previous._reusable_solver(category, model, key) if previous else None
+            if reused is not None:
+                self._solvers[category] = reused
+                continue
+            try:
+                solver = make_solver(config.solver, model.shapes, **arguments)
+            except TypeError as error:
+                raise ProblemError('solver', f'{config.solver} does not take these options: {error}') from None
+            except ProblemError as error:
+                raise ProblemError(error.field, f'{error} (category {category!r})') from None
+            self._solvers[category] = (model, key, solver)
+
+    def _reusable_solver(self, category, model, key):
+        entry = self._solvers.get(category)
+        return entry if entry is not None and entry[0] is model and entry[1] == key else None
+
+    def reconfigured(self, models: Mapping | None = None, **changes) -> 'EstimationPipeline':
+        """A new pipeline with some settings changed, re-using what it can."""
+        return EstimationPipeline(self.models if models is None else models, replace(self.config, **changes), self)
+
+    def solver_for(self, category: str):
+        return self._solvers[category][2]
+
+    def required_visible(self, category: str) -> int:
+        shapes = self.models[category].shapes
+        return max(self.config.min_visible_keypoints, minimum_visible_keypoints(shapes.shape[0]))
+
+    # ------------------------------------------------------------------ processing
+    def process(self, frame: Frame) -> FrameResult:
+        start = time.perf_counter()
+        results = [self.process_detection(detection) for detection in frame.detections]
+        return FrameResult(frame.stamp_ns, frame.frame_id, results, (time.perf_counter() - start) * 1e3)
+
+    def process_detection(self, detection: Detection) -> DetectionResult:
+        """Estimate one detection; every failure becomes a result with ``error`` set."""
+        try:
+            keypoints, weights = self.weights_for(detection)
+        except ProblemError as error:
+            return self._error(detection, str(error))
+        solver = self.solver_for(detection.category)
+        start = time.perf_counter()
+        try:
+            estimate = solver.solve(keypoints, weights)
+        except ProblemError as error:
+            return self._error(detection, f'rejected by {self.config.solver}: {error}')
+        except Exception as error:   # a solver bug must not take the node down; report it
+            return self._error(detection, f'{self.config.solver} failed: {type(error).__name__}: {error}')
+        solve_ms = (time.perf_counter() - start) * 1e3
+        try:
+            return self._result(detection, keypoints, weights, estimate, solve_ms)
+        except ProblemError as error:
+            return self._error(detection, str(error), solve_ms)
+
+    def weights_for(self, detection: Detection) -> tuple[np.ndarray, np.ndarray]:
+        """Validate a detection against its model and return (keypoints, weights) for eq. (11):
+        missing keypoints (score <= 0 or NaN coordinate) and scores <= score_threshold get
+        weight 0 and coordinates 0 (ignored)."""
+        if detection.rejection:
+            raise ProblemError('detection', detection.rejection)
+        if detection.category not in self.models:
+            raise ProblemError('category', f'unknown category {detection.category!r}; '
+                               f'known: {", ".join(sorted(self.models))}')
+        model = self.models[detection.category]
+        expected = model.shapes.shape[1]
+        if detection.num_keypoints != expected:
+            raise ProblemError('keypoints', f'{detection.num_keypoints} keypoints, but the model of '
+                               f'{detection.category!r} has {expected}')
+        scores = detection.scores
+        bad_score = np.flatnonzero(~np.isfinite(scores))
+        if bad_score.size:
+            raise ProblemError('scores', f'score of keypoint {int(bad_score[0])} is {scores[bad_score[0]]}')
+        visible = detection.visible
+        coordinates = detection.keypoints
+        infinite = np.flatnonzero(visible & ~np.all(np.isfinite(coordinates), axis=1))
+        if infinite.size:
+            raise ProblemError('keypoints', f'keypoint {int(infinite[0])} has an infinite coordinate')
+        with np.errstate(invalid='ignore'):
+            too_far = np.flatnonzero(visible & np.any(np.abs(coordinates) > self.config.max_pixel_coordinate, axis=1))
+        if too_far.size:
+            i = int(too_far[0])
+            raise ProblemError('keypoints', f'keypoint {i} at ({coordinates[i, 0]:.6g}, {coordinates[i, 1]:.6g}) px '
+                               f'is beyond max_pixel_coordinate {self.config.max_pixel_coordinate:g}')
+        used = visible & (scores > self.config.score_threshold)
+        weights = np.where(used, SCORE_TO_WEIGHT[self.config.score_to_weight](np.where(used, scores, 0.0)), 0.0)
+        needed = self.required_visible(detection.category)
+        count = int(np.count_nonzero(weights > 0))
+        if count < needed:
+            raise ProblemError('keypoints', f'{count} visible keypoints with score > {self.config.score_threshold:g}, '
+                               f'{needed} needed for {detection.category!r}')
+        return np.where(used[:, None], coordinates, 0.0), weights
+
+    def _result(self, detection, keypoints, weights, estimate: Estimate, solve_ms: float) -> DetectionResult:
+        model = self.models[detection.category]
+        coefficients = np.asarray(estimate.coefficients, dtype=float)
+        scale = float(np.sum(coefficients))
+        if not (np.all(np.isfinite(coefficients)) and np.all(np.isfinite(estimate.rotation))
+                and np.all(np.isfinite(estimate.translation))):
+            raise ProblemError('estimate', f'{estimate.solver} returned a non-finite estimate')
+        if not scale > 0:
+            raise ProblemError('estimate', 'all estimated shape coefficients are 0: no shape to place')
+        used = weights > 0
+        if estimate.inliers is not None:
+            used = used & np.asarray(estimate.inliers, dtype=bool)
+        intrinsics = self.config.intrinsics
+        perspective = None
+        if intrinsics is not None:
+            units_factor = METRES_PER_UNIT.get(model.units, 1.0)
+            metric_shape = np.tensordot(coefficients / scale, model.shapes, axes=1) * units_factor
+            units = 'm' if model.units in METRES_PER_UNIT else model.units
+            points = used if np.count_nonzero(used) >= 3 else weights > 0
+            perspective = metric_pose(estimate.rotation, metric_shape[points], keypoints[points],
+                                      scale / units_factor, intrinsics)
+            rotation, position = perspective.rotation, perspective.position
+            keypoints_camera = metric_shape @ rotation.T + position
+        else:
+            rotation, position = image_plane_pose(estimate.rotation, estimate.translation)
+            units = 'px'
+            keypoints_camera = estimate.shape(model.shapes) @ rotation.T + position
+        published = coefficients / scale if self.config.coefficient_output == 'normalized' else coefficients
+        return DetectionResult(
+            index=detection.index, category=detection.category, solver=estimate.solver,
+            estimate=estimate, position=position, quaternion=Rotation.from_matrix(rotation).as_quat(),
+            keypoints_camera=keypoints_camera, coefficients=published, scale=scale,
+            metric=intrinsics is not None, units=units, perspective=perspective,
+            visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(used)), solve_ms=solve_ms)
+
+    def _error(self, detection: Detection, message: str, solve_ms: float = 0.0) -> DetectionResult:
+        return DetectionResult(index=detection.index, category=detection.category, solver=self.config.solver,
+                               error=message, solve_ms=solve_ms)
