@@ -1,0 +1,407 @@
+# car: 12 shapes x 26 keypoints, units m.
+# Model file format: see docs/models.md (load with shape_estimator.models.load_model).
+name: "car"
+units: "m"
+description: "Exemplar vehicles (compact, hatchback, sedan, executive, estate, coupe, sports, crossover, suv, minivan, van, pickup) on 26 semantic keypoints. Metres; REP-103 model frame: x forward, y left, z up; origin at the centre of the footprint on the ground (x midway between the bumper faces). Built by scripts/build_models.py from the dimensions stated there."
+keypoints:
+  - "left_front_wheel"   # 0
+  - "right_front_wheel"   # 1
+  - "left_rear_wheel"   # 2
+  - "right_rear_wheel"   # 3
+  - "left_front_bumper_corner"   # 4
+  - "right_front_bumper_corner"   # 5
+  - "left_rear_bumper_corner"   # 6
+  - "right_rear_bumper_corner"   # 7
+  - "left_headlight_outer"   # 8
+  - "right_headlight_outer"   # 9
+  - "left_headlight_inner"   # 10
+  - "right_headlight_inner"   # 11
+  - "left_taillight_outer"   # 12
+  - "right_taillight_outer"   # 13
+  - "left_taillight_inner"   # 14
+  - "right_taillight_inner"   # 15
+  - "left_mirror"   # 16
+  - "right_mirror"   # 17
+  - "left_windshield_bottom"   # 18
+  - "right_windshield_bottom"   # 19
+  - "left_windshield_top"   # 20
+  - "right_windshield_top"   # 21
+  - "left_rear_window_top"   # 22
+  - "right_rear_window_top"   # 23
+  - "left_rear_window_bottom"   # 24
+  - "right_rear_window_bottom"   # 25
+shape_names:
+  - "compact"   # 0
+  - "hatchback"   # 1
+  - "sedan"   # 2
+  - "executive"   # 3
+  - "estate"   # 4
+  - "coupe"   # 5
+  - "sports"   # 6
+  - "crossover"   # 7
+  - "suv"   # 8
+  - "minivan"   # 9
+  - "van"   # 10
+  - "pickup"   # 11
+edges:
+  - [4, 0]   # left_front_bumper_corner - left_front_wheel
+  - [0, 2]   # left_front_wheel - left_rear_wheel
+  - [2, 6]   # left_rear_wheel - left_rear_bumper_corner
+  - [4, 8]   # left_front_bumper_corner - left_headlight_outer
+  - [8, 18]   # left_headlight_outer - left_windshield_bottom
+  - [18, 20]   # left_windshield_bottom - left_windshield_top
+  - [20, 22]   # left_windshield_top - left_rear_window_top
+  - [22, 24]   # left_rear_window_top - left_rear_window_bottom
+  - [24, 12]   # left_rear_window_bottom - left_taillight_outer
+  - [12, 6]   # left_taillight_outer - left_rear_bumper_corner
+  - [8, 10]   # left_headlight_outer - left_headlight_inner
+  - [12, 14]   # left_taillight_outer - left_taillight_inner
+  - [18, 16]   # left_windshield_bottom - left_mirror
+  - [5, 1]   # right_front_bumper_corner - right_front_wheel
+  - [1, 3]   # right_front_wheel - right_rear_wheel
+  - [3, 7]   # right_rear_wheel - right_rear_bumper_corner
+  - [5, 9]   # right_front_bumper_corner - right_headlight_outer
+  - [9, 19]   # right_headlight_outer - right_windshield_bottom
+  - [19, 21]   # right_windshield_bottom - right_windshield_top
+  - [21, 23]   # right_windshield_top - right_rear_window_top
+  - [23, 25]   # right_rear_window_top - right_rear_window_bottom
+  - [25, 13]   # right_rear_window_bottom - right_taillight_outer
+  - [13, 7]   # right_taillight_outer - right_rear_bumper_corner
+  - [9, 11]   # right_headlight_outer - right_headlight_inner
+  - [13, 15]   # right_taillight_outer - right_taillight_inner
+  - [19, 17]   # right_windshield_bottom - right_mirror
+  - [4, 5]   # left_front_bumper_corner - right_front_bumper_corner
+  - [10, 11]   # left_headlight_inner - right_headlight_inner
+  - [18, 19]   # left_windshield_bottom - right_windshield_bottom
+  - [20, 21]   # left_windshield_top - right_windshield_top
+  - [22, 23]   # left_rear_window_top - right_rear_window_top
+  - [24, 25]   # left_rear_window_bottom - right_rear_window_bottom
+  - [14, 15]   # left_taillight_inner - right_taillight_inner
+  - [6, 7]   # left_rear_bumper_corner - right_rear_bumper_corner
+  - [0, 1]   # left_front_wheel - right_front_wheel
+  - [2, 3]   # left_rear_wheel - right_rear_wheel
+shapes:
+  # shape 0: compact
+  - - [1.18, 0.7, 0.29]   # left_front_wheel
+    - [1.18, -0.7, 0.29]   # right_front_wheel
+    - [-1.22, 0.7, 0.29]   # left_rear_wheel
+    - [-1.22, -0.7, 0.29]   # right_rear_wheel
+    - [1.8, 0.62, 0.34]   # left_front_bumper_corner
+    - [1.8, -0.62, 0.34]   # right_front_bumper_corner
+    - [-1.8, 0.62, 0.34]   # left_rear_bumper_corner
+    - [-1.8, -0.62, 0.34]   # right_rear_bumper_corner
+    - [1.6, 0.74, 0.75]   # left_headlight_outer
+    - [1.6, -0.74, 0.75]   # right_headlight_outer
+    - [1.75, 0.44, 0.75]   # left_headlight_inner
+    - [1.75, -0.44, 0.75]   # right_headlight_inner
+    - [-1.65, 0.76, 0.9]   # left_taillight_outer
+    - [-1.65, -0.76, 0.9]   # right_taillight_outer
+    - [-1.77, 0.46, 0.9]   # left_taillight_inner
+    - [-1.77, -0.46, 0.9]   # right_taillight_inner
+    - [0.95, 0.92, 1.02]   # left_mirror
+    - [0.95, -0.92, 1.02]   # right_mirror
+    - [1.1, 0.7, 0.9]   # left_windshield_bottom
+    - [1.1, -0.7, 0.9]   # right_windshield_bottom
+    - [0.35, 0.61, 1.5]   # left_windshield_top
+    - [0.35, -0.61, 1.5]   # right_windshield_top
+    - [-1.33, 0.61, 1.5]   # left_rear_window_top
+    - [-1.33, -0.61, 1.5]   # right_rear_window_top
+    - [-1.68, 0.7, 0.95]   # left_rear_window_bottom
+    - [-1.68, -0.7, 0.95]   # right_rear_window_bottom
+  # shape 1: hatchback
+  - - [1.26, 0.77, 0.32]   # left_front_wheel
+    - [1.26, -0.77, 0.32]   # right_front_wheel
+    - [-1.37, 0.77, 0.32]   # left_rear_wheel
+    - [-1.37, -0.77, 0.32]   # right_rear_wheel
+    - [2.14, 0.695, 0.37]   # left_front_bumper_corner
+    - [2.14, -0.695, 0.37]   # right_front_bumper_corner
+    - [-2.14, 0.695, 0.37]   # left_rear_bumper_corner
+    - [-2.14, -0.695, 0.37]   # right_rear_bumper_corner
+    - [1.94, 0.815, 0.78]   # left_headlight_outer
+    - [1.94, -0.815, 0.78]   # right_headlight_outer
+    - [2.09, 0.465, 0.78]   # left_headlight_inner
+    - [2.09, -0.465, 0.78]   # right_headlight_inner
+    - [-1.99, 0.835, 0.95]   # left_taillight_outer
+    - [-1.99, -0.835, 0.95]   # right_taillight_outer
+    - [-2.11, 0.485, 0.95]   # left_taillight_inner
+    - [-2.11, -0.485, 0.95]   # right_taillight_inner
+    - [1.04, 1.005, 1.07]   # left_mirror
+    - [1.04, -1.005, 1.07]   # right_mirror
+    - [1.19, 0.775, 0.95]   # left_windshield_bottom
+    - [1.19, -0.775, 0.95]   # right_windshield_bottom
+    - [0.39, 0.66, 1.46]   # left_windshield_top
+    - [0.39, -0.66, 1.46]   # right_windshield_top
+    - [-1.49, 0.66, 1.46]   # left_rear_window_top
+    - [-1.49, -0.66, 1.46]   # right_rear_window_top
+    - [-1.99, 0.775, 0.98]   # left_rear_window_bottom
+    - [-1.99, -0.775, 0.98]   # right_rear_window_bottom
+  # shape 2: sedan
+  - - [1.455, 0.79, 0.33]   # left_front_wheel
+    - [1.455, -0.79, 0.33]   # right_front_wheel
+    - [-1.365, 0.79, 0.33]   # left_rear_wheel
+    - [-1.365, -0.79, 0.33]   # right_rear_wheel
+    - [2.425, 0.72, 0.38]   # left_front_bumper_corner
+    - [2.425, -0.72, 0.38]   # right_front_bumper_corner
+    - [-2.425, 0.72, 0.38]   # left_rear_bumper_corner
+    - [-2.425, -0.72, 0.38]   # right_rear_bumper_corner
+    - [2.225, 0.84, 0.75]   # left_headlight_outer
+    - [2.225, -0.84, 0.75]   # right_headlight_outer
+    - [2.375, 0.46, 0.75]   # left_headlight_inner
+    - [2.375, -0.46, 0.75]   # right_headlight_inner
+    - [-2.275, 0.86, 0.98]   # left_taillight_outer
+    - [-2.275, -0.86, 0.98]   # right_taillight_outer
+    - [-2.395, 0.48, 0.98]   # left_taillight_inner
+    - [-2.395, -0.48, 0.98]   # right_taillight_inner
+    - [1.025, 1.03, 1.1]   # left_mirror
+    - [1.025, -1.03, 1.1]   # right_mirror
+    - [1.175, 0.8, 0.98]   # left_windshield_bottom
+    - [1.175, -0.8, 0.98]   # right_windshield_bottom
+    - [0.375, 0.68, 1.45]   # left_windshield_top
+    - [0.375, -0.68, 1.45]   # right_windshield_top
+    - [-0.875, 0.68, 1.45]   # left_rear_window_top
+    - [-0.875, -0.68, 1.45]   # right_rear_window_top
+    - [-1.475, 0.8, 1.05]   # left_rear_window_bottom
+    - [-1.475, -0.8, 1.05]   # right_rear_window_bottom
+  # shape 3: executive
+  - - [1.64, 0.82, 0.35]   # left_front_wheel
+    - [1.64, -0.82, 0.35]   # right_front_wheel
+    - [-1.47, 0.82, 0.35]   # left_rear_wheel
+    - [-1.47, -0.82, 0.35]   # right_rear_wheel
+    - [2.59, 0.76, 0.4]   # left_front_bumper_corner
+    - [2.59, -0.76, 0.4]   # right_front_bumper_corner
+    - [-2.59, 0.76, 0.4]   # left_rear_bumper_corner
+    - [-2.59, -0.76, 0.4]   # right_rear_bumper_corner
+    - [2.39, 0.88, 0.76]   # left_headlight_outer
+    - [2.39, -0.88, 0.76]   # right_headlight_outer
+    - [2.54, 0.48, 0.76]   # left_headlight_inner
+    - [2.54, -0.48, 0.76]   # right_headlight_inner
+    - [-2.44, 0.9, 1.0]   # left_taillight_outer
+    - [-2.44, -0.9, 1.0]   # right_taillight_outer
+    - [-2.56, 0.5, 1.0]   # left_taillight_inner
+    - [-2.56, -0.5, 1.0]   # right_taillight_inner
+    - [1.09, 1.08, 1.12]   # left_mirror
+    - [1.09, -1.08, 1.12]   # right_mirror
+    - [1.24, 0.84, 1.0]   # left_windshield_bottom
+    - [1.24, -0.84, 1.0]   # right_windshield_bottom
+    - [0.39, 0.71, 1.5]   # left_windshield_top
+    - [0.39, -0.71, 1.5]   # right_windshield_top
+    - [-0.94, 0.71, 1.5]   # left_rear_window_top
+    - [-0.94, -0.71, 1.5]   # right_rear_window_top
+    - [-1.54, 0.84, 1.08]   # left_rear_window_bottom
+    - [-1.54, -0.84, 1.08]   # right_rear_window_bottom
+  # shape 4: estate
+  - - [1.465, 0.785, 0.33]   # left_front_wheel
+    - [1.465, -0.785, 0.33]   # right_front_wheel
+    - [-1.325, 0.785, 0.33]   # left_rear_wheel
+    - [-1.325, -0.785, 0.33]   # right_rear_wheel
+    - [2.385, 0.715, 0.38]   # left_front_bumper_corner
+    - [2.385, -0.715, 0.38]   # right_front_bumper_corner
+    - [-2.385, 0.715, 0.38]   # left_rear_bumper_corner
+    - [-2.385, -0.715, 0.38]   # right_rear_bumper_corner
+    - [2.185, 0.835, 0.76]   # left_headlight_outer
+    - [2.185, -0.835, 0.76]   # right_headlight_outer
+    - [2.335, 0.455, 0.76]   # left_headlight_inner
+    - [2.335, -0.455, 0.76]   # right_headlight_inner
+    - [-2.235, 0.855, 0.98]   # left_taillight_outer
+    - [-2.235, -0.855, 0.98]   # right_taillight_outer
+    - [-2.355, 0.475, 0.98]   # left_taillight_inner
+    - [-2.355, -0.475, 0.98]   # right_taillight_inner
+    - [1.035, 1.025, 1.1]   # left_mirror
+    - [1.035, -1.025, 1.1]   # right_mirror
+    - [1.185, 0.795, 0.98]   # left_windshield_bottom
+    - [1.185, -0.795, 0.98]   # right_windshield_bottom
+    - [0.385, 0.68, 1.51]   # left_windshield_top
+    - [0.385, -0.68, 1.51]   # right_windshield_top
+    - [-1.815, 0.68, 1.51]   # left_rear_window_top
+    - [-1.815, -0.68, 1.51]   # right_rear_window_top
+    - [-2.265, 0.795, 1.0]   # left_rear_window_bottom
+    - [-2.265, -0.795, 1.0]   # right_rear_window_bottom
+  # shape 5: coupe
+  - - [1.5, 0.79, 0.33]   # left_front_wheel
+    - [1.5, -0.79, 0.33]   # right_front_wheel
+    - [-1.31, 0.79, 0.33]   # left_rear_wheel
+    - [-1.31, -0.79, 0.33]   # right_rear_wheel
+    - [2.32, 0.725, 0.38]   # left_front_bumper_corner
+    - [2.32, -0.725, 0.38]   # right_front_bumper_corner
+    - [-2.32, 0.725, 0.38]   # left_rear_bumper_corner
+    - [-2.32, -0.725, 0.38]   # right_rear_bumper_corner
+    - [2.12, 0.845, 0.72]   # left_headlight_outer
+    - [2.12, -0.845, 0.72]   # right_headlight_outer
+    - [2.27, 0.445, 0.72]   # left_headlight_inner
+    - [2.27, -0.445, 0.72]   # right_headlight_inner
+    - [-2.17, 0.865, 0.95]   # left_taillight_outer
+    - [-2.17, -0.865, 0.95]   # right_taillight_outer
+    - [-2.29, 0.465, 0.95]   # left_taillight_inner
+    - [-2.29, -0.465, 0.95]   # right_taillight_inner
+    - [0.87, 1.035, 1.07]   # left_mirror
+    - [0.87, -1.035, 1.07]   # right_mirror
+    - [1.02, 0.805, 0.95]   # left_windshield_bottom
+    - [1.02, -0.805, 0.95]   # right_windshield_bottom
+    - [0.17, 0.65, 1.38]   # left_windshield_top
+    - [0.17, -0.65, 1.38]   # right_windshield_top
+    - [-0.72, 0.65, 1.38]   # left_rear_window_top
+    - [-0.72, -0.65, 1.38]   # right_rear_window_top
+    - [-1.52, 0.805, 1.0]   # left_rear_window_bottom
+    - [-1.52, -0.805, 1.0]   # right_rear_window_bottom
+  # shape 6: sports
+  - - [1.24, 0.81, 0.33]   # left_front_wheel
+    - [1.24, -0.81, 0.33]   # right_front_wheel
+    - [-1.24, 0.81, 0.33]   # left_rear_wheel
+    - [-1.24, -0.81, 0.33]   # right_rear_wheel
+    - [2.19, 0.75, 0.38]   # left_front_bumper_corner
+    - [2.19, -0.75, 0.38]   # right_front_bumper_corner
+    - [-2.19, 0.75, 0.38]   # left_rear_bumper_corner
+    - [-2.19, -0.75, 0.38]   # right_rear_bumper_corner
+    - [1.99, 0.87, 0.7]   # left_headlight_outer
+    - [1.99, -0.87, 0.7]   # right_headlight_outer
+    - [2.14, 0.47, 0.7]   # left_headlight_inner
+    - [2.14, -0.47, 0.7]   # right_headlight_inner
+    - [-2.04, 0.89, 0.9]   # left_taillight_outer
+    - [-2.04, -0.89, 0.9]   # right_taillight_outer
+    - [-2.16, 0.49, 0.9]   # left_taillight_inner
+    - [-2.16, -0.49, 0.9]   # right_taillight_inner
+    - [0.59, 1.05, 0.97]   # left_mirror
+    - [0.59, -1.05, 0.97]   # right_mirror
+    - [0.74, 0.83, 0.85]   # left_windshield_bottom
+    - [0.74, -0.83, 0.85]   # right_windshield_bottom
+    - [-0.11, 0.65, 1.22]   # left_windshield_top
+    - [-0.11, -0.65, 1.22]   # right_windshield_top
+    - [-0.84, 0.65, 1.22]   # left_rear_window_top
+    - [-0.84, -0.65, 1.22]   # right_rear_window_top
+    - [-1.79, 0.83, 0.95]   # left_rear_window_bottom
+    - [-1.79, -0.83, 0.95]   # right_rear_window_bottom
+  # shape 7: crossover
+  - - [1.32, 0.78, 0.35]   # left_front_wheel
+    - [1.32, -0.78, 0.35]   # right_front_wheel
+    - [-1.32, 0.78, 0.35]   # left_rear_wheel
+    - [-1.32, -0.78, 0.35]   # right_rear_wheel
+    - [2.2, 0.71, 0.4]   # left_front_bumper_corner
+    - [2.2, -0.71, 0.4]   # right_front_bumper_corner
+    - [-2.2, 0.71, 0.4]   # left_rear_bumper_corner
+    - [-2.2, -0.71, 0.4]   # right_rear_bumper_corner
+    - [2.0, 0.83, 0.85]   # left_headlight_outer
+    - [2.0, -0.83, 0.85]   # right_headlight_outer
+    - [2.15, 0.47, 0.85]   # left_headlight_inner
+    - [2.15, -0.47, 0.85]   # right_headlight_inner
+    - [-2.05, 0.85, 1.05]   # left_taillight_outer
+    - [-2.05, -0.85, 1.05]   # right_taillight_outer
+    - [-2.17, 0.49, 1.05]   # left_taillight_inner
+    - [-2.17, -0.49, 1.05]   # right_taillight_inner
+    - [1.1, 1.03, 1.17]   # left_mirror
+    - [1.1, -1.03, 1.17]   # right_mirror
+    - [1.25, 0.79, 1.05]   # left_windshield_bottom
+    - [1.25, -0.79, 1.05]   # right_windshield_bottom
+    - [0.45, 0.69, 1.62]   # left_windshield_top
+    - [0.45, -0.69, 1.62]   # right_windshield_top
+    - [-1.65, 0.69, 1.62]   # left_rear_window_top
+    - [-1.65, -0.69, 1.62]   # right_rear_window_top
+    - [-2.05, 0.79, 1.1]   # left_rear_window_bottom
+    - [-2.05, -0.79, 1.1]   # right_rear_window_bottom
+  # shape 8: suv
+  - - [1.56, 0.84, 0.38]   # left_front_wheel
+    - [1.56, -0.84, 0.38]   # right_front_wheel
+    - [-1.41, 0.84, 0.38]   # left_rear_wheel
+    - [-1.41, -0.84, 0.38]   # right_rear_wheel
+    - [2.46, 0.785, 0.43]   # left_front_bumper_corner
+    - [2.46, -0.785, 0.43]   # right_front_bumper_corner
+    - [-2.46, 0.785, 0.43]   # left_rear_bumper_corner
+    - [-2.46, -0.785, 0.43]   # right_rear_bumper_corner
+    - [2.26, 0.905, 0.95]   # left_headlight_outer
+    - [2.26, -0.905, 0.95]   # right_headlight_outer
+    - [2.41, 0.525, 0.95]   # left_headlight_inner
+    - [2.41, -0.525, 0.95]   # right_headlight_inner
+    - [-2.31, 0.925, 1.15]   # left_taillight_outer
+    - [-2.31, -0.925, 1.15]   # right_taillight_outer
+    - [-2.43, 0.545, 1.15]   # left_taillight_inner
+    - [-2.43, -0.545, 1.15]   # right_taillight_inner
+    - [1.21, 1.115, 1.27]   # left_mirror
+    - [1.21, -1.115, 1.27]   # right_mirror
+    - [1.36, 0.865, 1.15]   # left_windshield_bottom
+    - [1.36, -0.865, 1.15]   # right_windshield_bottom
+    - [0.61, 0.75, 1.75]   # left_windshield_top
+    - [0.61, -0.75, 1.75]   # right_windshield_top
+    - [-2.04, 0.75, 1.75]   # left_rear_window_top
+    - [-2.04, -0.75, 1.75]   # right_rear_window_top
+    - [-2.34, 0.865, 1.2]   # left_rear_window_bottom
+    - [-2.34, -0.865, 1.2]   # right_rear_window_bottom
+  # shape 9: minivan
+  - - [1.585, 0.86, 0.36]   # left_front_wheel
+    - [1.585, -0.86, 0.36]   # right_front_wheel
+    - [-1.445, 0.86, 0.36]   # left_rear_wheel
+    - [-1.445, -0.86, 0.36]   # right_rear_wheel
+    - [2.585, 0.795, 0.41]   # left_front_bumper_corner
+    - [2.585, -0.795, 0.41]   # right_front_bumper_corner
+    - [-2.585, 0.795, 0.41]   # left_rear_bumper_corner
+    - [-2.585, -0.795, 0.41]   # right_rear_bumper_corner
+    - [2.385, 0.915, 0.9]   # left_headlight_outer
+    - [2.385, -0.915, 0.9]   # right_headlight_outer
+    - [2.535, 0.535, 0.9]   # left_headlight_inner
+    - [2.535, -0.535, 0.9]   # right_headlight_inner
+    - [-2.435, 0.935, 1.1]   # left_taillight_outer
+    - [-2.435, -0.935, 1.1]   # right_taillight_outer
+    - [-2.555, 0.555, 1.1]   # left_taillight_inner
+    - [-2.555, -0.555, 1.1]   # right_taillight_inner
+    - [1.485, 1.125, 1.17]   # left_mirror
+    - [1.485, -1.125, 1.17]   # right_mirror
+    - [1.635, 0.875, 1.05]   # left_windshield_bottom
+    - [1.635, -0.875, 1.05]   # right_windshield_bottom
+    - [0.585, 0.775, 1.78]   # left_windshield_top
+    - [0.585, -0.775, 1.78]   # right_windshield_top
+    - [-2.185, 0.775, 1.78]   # left_rear_window_top
+    - [-2.185, -0.775, 1.78]   # right_rear_window_top
+    - [-2.485, 0.875, 1.1]   # left_rear_window_bottom
+    - [-2.485, -0.875, 1.1]   # right_rear_window_bottom
+  # shape 10: van
+  - - [1.65, 0.87, 0.35]   # left_front_wheel
+    - [1.65, -0.87, 0.35]   # right_front_wheel
+    - [-1.65, 0.87, 0.35]   # left_rear_wheel
+    - [-1.65, -0.87, 0.35]   # right_rear_wheel
+    - [2.6, 0.8, 0.4]   # left_front_bumper_corner
+    - [2.6, -0.8, 0.4]   # right_front_bumper_corner
+    - [-2.6, 0.8, 0.4]   # left_rear_bumper_corner
+    - [-2.6, -0.8, 0.4]   # right_rear_bumper_corner
+    - [2.4, 0.92, 0.95]   # left_headlight_outer
+    - [2.4, -0.92, 0.95]   # right_headlight_outer
+    - [2.55, 0.62, 0.95]   # left_headlight_inner
+    - [2.55, -0.62, 0.95]   # right_headlight_inner
+    - [-2.45, 0.94, 0.75]   # left_taillight_outer
+    - [-2.45, -0.94, 0.75]   # right_taillight_outer
+    - [-2.57, 0.64, 0.75]   # left_taillight_inner
+    - [-2.57, -0.64, 0.75]   # right_taillight_inner
+    - [1.7, 1.2, 1.27]   # left_mirror
+    - [1.7, -1.2, 1.27]   # right_mirror
+    - [1.85, 0.88, 1.15]   # left_windshield_bottom
+    - [1.85, -0.88, 1.15]   # right_windshield_bottom
+    - [1.3, 0.85, 2.05]   # left_windshield_top
+    - [1.3, -0.85, 2.05]   # right_windshield_top
+    - [-2.54, 0.85, 2.05]   # left_rear_window_top
+    - [-2.54, -0.85, 2.05]   # right_rear_window_top
+    - [-2.57, 0.88, 1.15]   # left_rear_window_bottom
+    - [-2.57, -0.88, 1.15]   # right_rear_window_bottom
+  # shape 11: pickup
+  - - [1.965, 0.87, 0.4]   # left_front_wheel
+    - [1.965, -0.87, 0.4]   # right_front_wheel
+    - [-1.715, 0.87, 0.4]   # left_rear_wheel
+    - [-1.715, -0.87, 0.4]   # right_rear_wheel
+    - [2.945, 0.815, 0.45]   # left_front_bumper_corner
+    - [2.945, -0.815, 0.45]   # right_front_bumper_corner
+    - [-2.945, 0.815, 0.45]   # left_rear_bumper_corner
+    - [-2.945, -0.815, 0.45]   # right_rear_bumper_corner
+    - [2.745, 0.935, 1.05]   # left_headlight_outer
+    - [2.745, -0.935, 1.05]   # right_headlight_outer
+    - [2.895, 0.635, 1.05]   # left_headlight_inner
+    - [2.895, -0.635, 1.05]   # right_headlight_inner
+    - [-2.795, 0.955, 1.1]   # left_taillight_outer
+    - [-2.795, -0.955, 1.1]   # right_taillight_outer
+    - [-2.915, 0.655, 1.1]   # left_taillight_inner
+    - [-2.915, -0.655, 1.1]   # right_taillight_inner
+    - [1.345, 1.195, 1.37]   # left_mirror
+    - [1.345, -1.195, 1.37]   # right_mirror
+    - [1.495, 0.895, 1.25]   # left_windshield_bottom
+    - [1.495, -0.895, 1.25]   # right_windshield_bottom
+    - [0.795, 0.81, 1.96]   # left_windshield_top
+    - [0.795, -0.81, 1.96]   # right_windshield_top
+    - [-1.045, 0.81, 1.96]   # left_rear_window_top
+    - [-1.045, -0.81, 1.96]   # right_rear_window_top
+    - [-1.095, 0.895, 1.45]   # left_rear_window_bottom
+    - [-1.095, -0.895, 1.45]   # right_rear_window_bottom

@@ -1,0 +1,232 @@
+# human: 10 shapes x 17 keypoints, units m.
+# Model file format: see docs/models.md (load with shape_estimator.models.load_model).
+name: "human"
+units: "m"
+description: "Human stick figures: standing_average, standing_tall, standing_short, standing_child, walking_left_average, walking_right_average, walking_left_child, walking_right_child, sitting_average, reaching_average. 17 joints, metres; REP-103 model frame: x facing direction, y left, z up; origin on the floor below the pelvis (midpoint of the hip joints). Built by scripts/build_models.py from anthropometric proportions."
+keypoints:
+  - "pelvis"   # 0
+  - "left_hip"   # 1
+  - "right_hip"   # 2
+  - "left_knee"   # 3
+  - "right_knee"   # 4
+  - "left_ankle"   # 5
+  - "right_ankle"   # 6
+  - "spine"   # 7
+  - "thorax"   # 8
+  - "nose"   # 9
+  - "head_top"   # 10
+  - "left_shoulder"   # 11
+  - "right_shoulder"   # 12
+  - "left_elbow"   # 13
+  - "right_elbow"   # 14
+  - "left_wrist"   # 15
+  - "right_wrist"   # 16
+shape_names:
+  - "standing_average"   # 0
+  - "standing_tall"   # 1
+  - "standing_short"   # 2
+  - "standing_child"   # 3
+  - "walking_left_average"   # 4
+  - "walking_right_average"   # 5
+  - "walking_left_child"   # 6
+  - "walking_right_child"   # 7
+  - "sitting_average"   # 8
+  - "reaching_average"   # 9
+edges:
+  - [0, 1]   # pelvis - left_hip
+  - [1, 3]   # left_hip - left_knee
+  - [3, 5]   # left_knee - left_ankle
+  - [0, 2]   # pelvis - right_hip
+  - [2, 4]   # right_hip - right_knee
+  - [4, 6]   # right_knee - right_ankle
+  - [0, 7]   # pelvis - spine
+  - [7, 8]   # spine - thorax
+  - [8, 9]   # thorax - nose
+  - [9, 10]   # nose - head_top
+  - [8, 11]   # thorax - left_shoulder
+  - [11, 13]   # left_shoulder - left_elbow
+  - [13, 15]   # left_elbow - left_wrist
+  - [8, 12]   # thorax - right_shoulder
+  - [12, 14]   # right_shoulder - right_elbow
+  - [14, 16]   # right_elbow - right_wrist
+shapes:
+  # shape 0: standing_average
+  - - [0.0, 0.0, 0.9275]   # pelvis
+    - [0.0, 0.1006, 0.9275]   # left_hip
+    - [0.0, -0.1006, 0.9275]   # right_hip
+    - [0.0, 0.1006, 0.4988]   # left_knee
+    - [0.0, -0.1006, 0.4988]   # right_knee
+    - [0.0, 0.1006, 0.0683]   # left_ankle
+    - [0.0, -0.1006, 0.0683]   # right_ankle
+    - [0.0, 0.0, 1.1291]   # spine
+    - [0.0, 0.0, 1.4315]   # thorax
+    - [0.0613, 0.0, 1.5925]   # nose
+    - [0.0, 0.0, 1.75]   # head_top
+    - [0.0, 0.1926, 1.4315]   # left_shoulder
+    - [0.0, -0.1926, 1.4315]   # right_shoulder
+    - [0.0, 0.227, 1.1043]   # left_elbow
+    - [0.0, -0.227, 1.1043]   # right_elbow
+    - [0.0, 0.2535, 0.8519]   # left_wrist
+    - [0.0, -0.2535, 0.8519]   # right_wrist
+  # shape 1: standing_tall
+  - - [0.0, 0.0, 1.007]   # pelvis
+    - [0.0, 0.1092, 1.007]   # left_hip
+    - [0.0, -0.1092, 1.007]   # right_hip
+    - [0.0, 0.1092, 0.5415]   # left_knee
+    - [0.0, -0.1092, 0.5415]   # right_knee
+    - [0.0, 0.1092, 0.0741]   # left_ankle
+    - [0.0, -0.1092, 0.0741]   # right_ankle
+    - [0.0, 0.0, 1.2259]   # spine
+    - [0.0, 0.0, 1.5542]   # thorax
+    - [0.0665, 0.0, 1.729]   # nose
+    - [0.0, 0.0, 1.9]   # head_top
+    - [0.0, 0.2221, 1.5542]   # left_shoulder
+    - [0.0, -0.2221, 1.5542]   # right_shoulder
+    - [0.0, 0.2594, 1.199]   # left_elbow
+    - [0.0, -0.2594, 1.199]   # right_elbow
+    - [0.0, 0.2882, 0.925]   # left_wrist
+    - [0.0, -0.2882, 0.925]   # right_wrist
+  # shape 2: standing_short
+  - - [0.0, 0.0, 0.8374]   # pelvis
+    - [0.0, 0.0948, 0.8374]   # left_hip
+    - [0.0, -0.0948, 0.8374]   # right_hip
+    - [0.0, 0.0948, 0.4503]   # left_knee
+    - [0.0, -0.0948, 0.4503]   # right_knee
+    - [0.0, 0.0948, 0.0616]   # left_ankle
+    - [0.0, -0.0948, 0.0616]   # right_ankle
+    - [0.0, 0.0, 1.0194]   # spine
+    - [0.0, 0.0, 1.2924]   # thorax
+    - [0.0553, 0.0, 1.4378]   # nose
+    - [0.0, 0.0, 1.58]   # head_top
+    - [0.0, 0.1645, 1.2924]   # left_shoulder
+    - [0.0, -0.1645, 1.2924]   # right_shoulder
+    - [0.0, 0.1956, 0.997]   # left_elbow
+    - [0.0, -0.1956, 0.997]   # right_elbow
+    - [0.0, 0.2195, 0.7692]   # left_wrist
+    - [0.0, -0.2195, 0.7692]   # right_wrist
+  # shape 3: standing_child
+  - - [0.0, 0.0, 0.6125]   # pelvis
+    - [0.0, 0.0688, 0.6125]   # left_hip
+    - [0.0, -0.0688, 0.6125]   # right_hip
+    - [0.0, 0.0688, 0.3313]   # left_knee
+    - [0.0, -0.0688, 0.3313]   # right_knee
+    - [0.0, 0.0688, 0.05]   # left_ankle
+    - [0.0, -0.0688, 0.05]   # right_ankle
+    - [0.0, 0.0, 0.7625]   # spine
+    - [0.0, 0.0, 0.9875]   # thorax
+    - [0.0438, 0.0, 1.1063]   # nose
+    - [0.0, 0.0, 1.25]   # head_top
+    - [0.0, 0.1328, 0.9875]   # left_shoulder
+    - [0.0, -0.1328, 0.9875]   # right_shoulder
+    - [0.0, 0.1563, 0.7637]   # left_elbow
+    - [0.0, -0.1563, 0.7637]   # right_elbow
+    - [0.0, 0.174, 0.5959]   # left_wrist
+    - [0.0, -0.174, 0.5959]   # right_wrist
+  # shape 4: walking_left_average
+  - - [0.0, 0.0, 0.8614]   # pelvis
+    - [0.0, 0.1006, 0.8614]   # left_hip
+    - [0.0, -0.1006, 0.8614]   # right_hip
+    - [0.1812, 0.1006, 0.4728]   # left_knee
+    - [-0.111, -0.1006, 0.4472]   # right_knee
+    - [0.3284, 0.1006, 0.0683]   # left_ankle
+    - [-0.4154, -0.1006, 0.1428]   # right_ankle
+    - [0.0141, 0.0, 1.0625]   # spine
+    - [0.0352, 0.0, 1.3641]   # thorax
+    - [0.1075, 0.0, 1.5205]   # nose
+    - [0.0574, 0.0, 1.6819]   # head_top
+    - [0.0352, 0.1926, 1.3641]   # left_shoulder
+    - [0.0352, -0.1926, 1.3641]   # right_shoulder
+    - [-0.055, 0.227, 1.0496]   # left_elbow
+    - [0.1682, -0.227, 1.0652]   # right_elbow
+    - [-0.0594, 0.2535, 0.7973]   # left_wrist
+    - [0.3724, -0.2535, 0.9169]   # right_wrist
+  # shape 5: walking_right_average
+  - - [0.0, 0.0, 0.8614]   # pelvis
+    - [0.0, 0.1006, 0.8614]   # left_hip
+    - [0.0, -0.1006, 0.8614]   # right_hip
+    - [-0.111, 0.1006, 0.4472]   # left_knee
+    - [0.1812, -0.1006, 0.4728]   # right_knee
+    - [-0.4154, 0.1006, 0.1428]   # left_ankle
+    - [0.3284, -0.1006, 0.0683]   # right_ankle
+    - [0.0141, 0.0, 1.0625]   # spine
+    - [0.0352, 0.0, 1.3641]   # thorax
+    - [0.1075, 0.0, 1.5205]   # nose
+    - [0.0574, 0.0, 1.6819]   # head_top
+    - [0.0352, 0.1926, 1.3641]   # left_shoulder
+    - [0.0352, -0.1926, 1.3641]   # right_shoulder
+    - [0.1682, 0.227, 1.0652]   # left_elbow
+    - [-0.055, -0.227, 1.0496]   # right_elbow
+    - [0.3724, 0.2535, 0.9169]   # left_wrist
+    - [-0.0594, -0.2535, 0.7973]   # right_wrist
+  # shape 6: walking_left_child
+  - - [0.0, 0.0, 0.5692]   # pelvis
+    - [0.0, 0.0688, 0.5692]   # left_hip
+    - [0.0, -0.0688, 0.5692]   # right_hip
+    - [0.1189, 0.0688, 0.3143]   # left_knee
+    - [-0.0728, -0.0688, 0.2975]   # right_knee
+    - [0.2151, 0.0688, 0.05]   # left_ankle
+    - [-0.2717, -0.0688, 0.0986]   # right_ankle
+    - [0.0105, 0.0, 0.7188]   # spine
+    - [0.0262, 0.0, 0.9433]   # thorax
+    - [0.0781, 0.0, 1.0587]   # nose
+    - [0.0445, 0.0, 1.2051]   # head_top
+    - [0.0262, 0.1328, 0.9433]   # left_shoulder
+    - [0.0262, -0.1328, 0.9433]   # right_shoulder
+    - [-0.0355, 0.1563, 0.7282]   # left_elbow
+    - [0.1172, -0.1563, 0.7389]   # right_elbow
+    - [-0.0384, 0.174, 0.5604]   # left_wrist
+    - [0.2529, -0.174, 0.6402]   # right_wrist
+  # shape 7: walking_right_child
+  - - [0.0, 0.0, 0.5692]   # pelvis
+    - [0.0, 0.0688, 0.5692]   # left_hip
+    - [0.0, -0.0688, 0.5692]   # right_hip
+    - [-0.0728, 0.0688, 0.2975]   # left_knee
+    - [0.1189, -0.0688, 0.3143]   # right_knee
+    - [-0.2717, 0.0688, 0.0986]   # left_ankle
+    - [0.2151, -0.0688, 0.05]   # right_ankle
+    - [0.0105, 0.0, 0.7188]   # spine
+    - [0.0262, 0.0, 0.9433]   # thorax
+    - [0.0781, 0.0, 1.0587]   # nose
+    - [0.0445, 0.0, 1.2051]   # head_top
+    - [0.0262, 0.1328, 0.9433]   # left_shoulder
+    - [0.0262, -0.1328, 0.9433]   # right_shoulder
+    - [0.1172, 0.1563, 0.7389]   # left_elbow
+    - [-0.0355, -0.1563, 0.7282]   # right_elbow
+    - [0.2529, 0.174, 0.6402]   # left_wrist
+    - [-0.0384, -0.174, 0.5604]   # right_wrist
+  # shape 8: sitting_average
+  - - [0.0, 0.0, 0.4987]   # pelvis
+    - [0.0, 0.1006, 0.4987]   # left_hip
+    - [0.0, -0.1006, 0.4987]   # right_hip
+    - [0.4288, 0.1006, 0.4987]   # left_knee
+    - [0.4288, -0.1006, 0.4987]   # right_knee
+    - [0.4288, 0.1006, 0.0682]   # left_ankle
+    - [0.4288, -0.1006, 0.0682]   # right_ankle
+    - [0.0176, 0.0, 0.6996]   # spine
+    - [0.0439, 0.0, 1.0008]   # thorax
+    - [0.119, 0.0, 1.1559]   # nose
+    - [0.0717, 0.0, 1.3181]   # head_top
+    - [0.0439, 0.1926, 1.0008]   # left_shoulder
+    - [0.0439, -0.1926, 1.0008]   # right_shoulder
+    - [0.1278, 0.2498, 0.6879]   # left_elbow
+    - [0.1278, -0.2498, 0.6879]   # right_elbow
+    - [0.3767, 0.2938, 0.6661]   # left_wrist
+    - [0.3767, -0.2938, 0.6661]   # right_wrist
+  # shape 9: reaching_average
+  - - [0.0, 0.0, 0.9275]   # pelvis
+    - [0.0, 0.1006, 0.9275]   # left_hip
+    - [0.0, -0.1006, 0.9275]   # right_hip
+    - [0.0, 0.1006, 0.4988]   # left_knee
+    - [0.0, -0.1006, 0.4988]   # right_knee
+    - [0.0, 0.1006, 0.0683]   # left_ankle
+    - [0.0, -0.1006, 0.0683]   # right_ankle
+    - [0.0281, 0.0, 1.1271]   # spine
+    - [0.0701, 0.0, 1.4266]   # thorax
+    - [0.1532, 0.0, 1.5775]   # nose
+    - [0.1145, 0.0, 1.742]   # head_top
+    - [0.0701, 0.1926, 1.4266]   # left_shoulder
+    - [0.0701, -0.1926, 1.4266]   # right_shoulder
+    - [0.3989, 0.1926, 1.4151]   # left_elbow
+    - [0.3989, -0.1926, 1.4151]   # right_elbow
+    - [0.6462, 0.1926, 1.4722]   # left_wrist
+    - [0.6462, -0.1926, 1.4722]   # right_wrist
