@@ -1,0 +1,222 @@
+"""The synthetic scene generator, checked against independent projections, and Shape* on the
+shipped car model."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shape_estimator.cli import synth as synth_cli
+from shape_estimator.models import load_model
+from shape_estimator.problem import ProblemError, ShapeProblem
+from shape_estimator.synth import LEVEL_VIEW, SceneConfig, generate_scene, road_rotation
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+CAR = load_model(REPOSITORY / 'config' / 'models' / 'car.yaml')
+
+
+def pinhole(points_camera, fx, fy, cx, cy):
+    """Written out here on purpose: an independent check of the generator's projection."""
+    x, y, z = np.asarray(points_camera).T
+    return np.column_stack([fx * x / z + cx, fy * y / z + cy])
+
+
+def assert_rotation(matrix):
+    assert np.allclose(matrix @ matrix.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(matrix), 1.0)
+
+
+# ------------------------------------------------------------------------------ projection
+def test_weak_perspective_scene_matches_eq_9():
+    config = SceneConfig(camera='weak', depth=20.0, fx=900.0)
+    scene = generate_scene(CAR, config, np.random.default_rng(4))
+    truth = scene.truth
+    assert_rotation(truth.rotation)
+    shape = np.tensordot(truth.metric_coefficients, CAR.shapes, axes=1)
+    assert np.allclose(truth.shape, shape)
+    assert truth.scale == 900.0 / 20.0
+    expected = truth.scale * (shape @ truth.rotation.T)[:, :2] + truth.translation
+    assert np.allclose(scene.keypoints, expected, atol=1e-9)
+    # the truth's eq. (11) coefficients reproduce the keypoints with s_x = s_y = 1
+    problem = ShapeProblem.create(scene.keypoints, scene.basis, scene.weights)
+    assert problem.objective(truth.rotation, truth.translation, truth.coefficients) < 1e-15
+    assert np.isclose(truth.coefficients.sum(), truth.scale)     # Dirichlet: sum of metric coefficients 1
+    # the origin is imaged near the principal point (lateral jitter 25 % of the half image)
+    assert np.all(np.abs(truth.translation - [640.0, 360.0]) <= [160.0, 90.0])
+
+
+def test_perspective_scene_matches_pinhole_projection():
+    config = SceneConfig(camera='perspective', fx=1100.0, fy=1000.0, cx=600.0, cy=350.0, depth=12.0,
+                         rotation='road')
+    scene = generate_scene(CAR, config, 11)
+    truth = scene.truth
+    assert truth.position[2] == 12.0
+    camera_points = truth.shape @ truth.rotation.T + truth.position
+    assert np.all(camera_points[:, 2] > 0)
+    assert np.allclose(scene.keypoints, pinhole(camera_points, 1100.0, 1000.0, 600.0, 350.0), atol=1e-9)
+    assert truth.intrinsics == dict(fx=1100.0, fy=1000.0, cx=600.0, cy=350.0, width=1280, height=720)
+    assert np.isclose(truth.scale, 1100.0 / camera_points[:, 2].mean())
+
+
+def test_weak_perspective_truth_of_a_far_perspective_scene():
+    """The truth's weak-perspective scale and translation describe a distant object's image."""
+    config = SceneConfig(camera='perspective', depth=300.0, fx=20000.0, fy=20000.0, rotation='road')
+    scene = generate_scene(CAR, config, 5)
+    truth = scene.truth
+    weak = truth.scale * (truth.shape @ truth.rotation.T)[:, :2] + truth.translation
+    extent = np.ptp(scene.keypoints, axis=0).max()
+    assert extent > 200                                          # a few hundred pixels wide
+    assert np.abs(weak - scene.keypoints).max() < 0.02 * extent  # depth/extent ~ 60: weak perspective holds
+
+
+def test_too_close_object_is_refused():
+    with pytest.raises(ProblemError, match='depth'):
+        generate_scene(CAR, SceneConfig(camera='perspective', depth=1.0), 0)
+
+
+# ------------------------------------------------------------------------------ rotations
+def test_road_rotation_keeps_up_up():
+    level = road_rotation(0.0, 0.0, 0.0)
+    assert np.array_equal(level, LEVEL_VIEW)
+    assert_rotation(LEVEL_VIEW)
+    assert np.allclose(level @ [0, 0, 1], [0, -1, 0])        # model up -> image up (camera -y)
+    assert np.allclose(level @ [1, 0, 0], [0, 0, 1])         # yaw 0: the car points away from the camera
+    elevation = np.radians(20.0)
+    view = road_rotation(0.7, elevation, 0.0)
+    optical_axis = view.T @ [0, 0, 1]                        # in the model frame
+    assert np.isclose(optical_axis[2], -np.sin(elevation))   # looking down
+    rng = np.random.default_rng(0)
+    for seed in range(50):
+        scene = generate_scene(CAR, SceneConfig(rotation='road'), rng)
+        up_in_camera = scene.truth.rotation @ [0, 0, 1]
+        assert up_in_camera[1] < -np.cos(np.radians(26.0))   # within elevation + roll of image-up
+        # the roof is above the wheels in the image (image v grows downwards)
+        roof = scene.keypoints[CAR.keypoint_index('left_windshield_top')][1]
+        wheel = scene.keypoints[CAR.keypoint_index('left_front_wheel')][1]
+        assert roof < wheel
+
+
+def test_uniform_rotation_covers_so3():
+    rotations = np.array([generate_scene(CAR, SceneConfig(), seed).truth.rotation for seed in range(400)])
+    for rotation in rotations[:20]:
+        assert_rotation(rotation)
+    assert np.abs(rotations.mean(axis=0)).max() < 0.1      # the Haar mean is zero
+    ups = rotations @ [0, 0, 1]
+    assert ups[:, 1].min() < -0.9 and ups[:, 1].max() > 0.9  # up points every way
+
+
+# ------------------------------------------------------------------------------ coefficients
+def test_coefficient_draws():
+    dirichlet = generate_scene(CAR, SceneConfig(), 1).truth.metric_coefficients
+    assert np.all(dirichlet >= 0) and np.isclose(dirichlet.sum(), 1.0) and np.count_nonzero(dirichlet) == 12
+    uniform = np.array([generate_scene(CAR, SceneConfig(coefficients='uniform'), s).truth.metric_coefficients
+                        for s in range(50)])
+    assert uniform.min() >= 0 and uniform.max() <= 1 and abs(uniform.mean() - 0.5) < 0.05
+    sparse = generate_scene(CAR, SceneConfig(active_shapes=2), 3).truth.metric_coefficients
+    assert np.count_nonzero(sparse) == 2 and np.isclose(sparse.sum(), 1.0)
+    one = generate_scene(CAR, SceneConfig(active_shapes=1), 3).truth
+    assert np.count_nonzero(one.metric_coefficients) == 1
+    assert np.allclose(one.shape, CAR.shapes[np.flatnonzero(one.metric_coefficients)[0]])
+
+
+def test_section_7_1_protocol_on_a_random_basis():
+    """Sec. 7.1: B ~ N(0, 1), c ~ U[0, 1], t = 0, s = 1, noise 0.01."""
+    rng = np.random.default_rng(8)
+    basis = rng.normal(size=(5, 100, 3))
+    config = SceneConfig(weak_scale=1.0, translation_px=(0.0, 0.0), coefficients='uniform', noise_px=0.01)
+    scene = generate_scene(basis, config, rng)
+    truth = scene.truth
+    assert np.array_equal(truth.coefficients, truth.metric_coefficients)
+    clean = (np.tensordot(truth.coefficients, basis, axes=1) @ truth.rotation.T)[:, :2]
+    residual = scene.keypoints - clean
+    assert 0.008 < residual.std() < 0.012 and abs(residual.mean()) < 0.003
+    assert scene.keypoint_names[:2] == ('kp0', 'kp1')
+
+
+# ------------------------------------------------------------------------------ corruption
+def test_noise_outliers_and_missing_keypoints():
+    rng = np.random.default_rng(2)
+    basis = rng.normal(size=(2, 2000, 3))
+    config = SceneConfig(weak_scale=50.0, noise_px=2.0, outlier_rate=0.3, missing_rate=0.1)
+    scene = generate_scene(basis, config, 9)
+    truth = scene.truth
+    missing = scene.weights == 0
+    assert missing.sum() == 200 and np.all(scene.keypoints[missing] == 0)
+    assert set(np.unique(scene.weights)) == {0.0, 1.0}
+    assert truth.outliers.sum() == round(0.3 * 1800) and not np.any(truth.outliers & missing)
+    assert np.array_equal(truth.inliers, ~missing & ~truth.outliers)
+    clean = truth.scale * (truth.shape @ truth.rotation.T)[:, :2] + truth.translation
+    noise = scene.keypoints[truth.inliers] - clean[truth.inliers]
+    assert abs(noise.std() - 2.0) < 0.1 and abs(noise.mean()) < 0.1
+    outliers = scene.keypoints[truth.outliers]
+    assert outliers.min() >= 0 and np.all(outliers.max(axis=0) <= [1280, 720])
+    assert np.median(np.linalg.norm(outliers - clean[truth.outliers], axis=1)) > 50   # far from the truth
+
+    boxed = generate_scene(basis, SceneConfig(weak_scale=50.0, outlier_rate=0.5, outlier_region='bbox'), 9)
+    boxed_clean = boxed.truth.scale * (boxed.truth.shape @ boxed.truth.rotation.T)[:, :2] + boxed.truth.translation
+    low, high = boxed_clean.min(axis=0), boxed_clean.max(axis=0)
+    points = boxed.keypoints[boxed.truth.outliers]
+    assert np.all(points >= low) and np.all(points <= high)
+
+
+def test_same_seed_same_scene_and_noise_does_not_change_the_pose():
+    config = SceneConfig(noise_px=1.0, outlier_rate=0.2, missing_rate=0.1, rotation='road')
+    a, b = generate_scene(CAR, config, 42), generate_scene(CAR, config, np.random.default_rng(42))
+    assert np.array_equal(a.keypoints, b.keypoints) and np.array_equal(a.truth.rotation, b.truth.rotation)
+    assert json.dumps(a.to_json()) == json.dumps(b.to_json())
+    c = generate_scene(CAR, config, 43)
+    assert not np.allclose(a.keypoints, c.keypoints)
+    quiet = generate_scene(CAR, SceneConfig(noise_px=3.0, outlier_rate=0.2, missing_rate=0.1, rotation='road'), 42)
+    assert np.array_equal(quiet.truth.rotation, a.truth.rotation)
+    assert np.array_equal(quiet.truth.metric_coefficients, a.truth.metric_coefficients)
+    assert np.array_equal(quiet.truth.inliers, a.truth.inliers)
+
+
+def test_too_many_missing_keypoints_is_refused():
+    with pytest.raises(ProblemError, match=r'^missing_rate: 18 of 26 keypoints missing'):
+        generate_scene(CAR, SceneConfig(missing_rate=0.7), 0)
+
+
+@pytest.mark.parametrize('field, value', [('camera', 'fisheye'), ('rotation', 'spin'), ('coefficients', 'gauss'),
+                                          ('outlier_region', 'moon'), ('fx', 0.0), ('depth', -1.0),
+                                          ('noise_px', -1.0), ('outlier_rate', 1.0), ('missing_rate', -0.1),
+                                          ('image_width', 0), ('road_elevation_deg', (30.0, 10.0)),
+                                          ('weak_scale', float('nan')), ('active_shapes', -1)])
+def test_invalid_config_names_the_field(field, value):
+    with pytest.raises(ProblemError) as caught:
+        SceneConfig(**{field: value})
+    assert caught.value.field == field
+
+
+# ------------------------------------------------------------------------------ JSON and CLI
+def test_json_is_a_valid_problem_with_truth():
+    scene = generate_scene(CAR, SceneConfig(camera='perspective', noise_px=1.0, outlier_rate=0.3), 0)
+    data = json.loads(json.dumps(scene.to_json()))
+    assert {'keypoints', 'basis', 'weights', 'alpha', 'truth', 'scene'} <= set(data)
+    problem = ShapeProblem.create(data['keypoints'], data['basis'], data['weights'], data['alpha'])
+    assert problem.basis.shape == (12, 26, 3)
+    truth = data['truth']
+    assert np.allclose(truth['rotation'], scene.truth.rotation) and truth['position'][2] == 15.0
+    assert sum(truth['inliers']) == 26 - round(0.3 * 26)
+    assert data['scene']['keypoint_names'] == list(CAR.keypoint_names)
+    assert 'truth' not in scene.to_json(include_truth=False)
+
+
+def test_cli_writes_scene_and_truth(tmp_path, capsys):
+    scene_path, truth_path = tmp_path / 'scene.json', tmp_path / 'truth.json'
+    args = ['--model', str(REPOSITORY / 'config' / 'models' / 'car.yaml'), '--seed', '0', '--outliers', '0.3',
+            '--noise-px', '1', '--camera', 'perspective', '--output', str(scene_path)]
+    assert synth_cli.main(args) == 0
+    with_truth = json.loads(scene_path.read_text())
+    assert synth_cli.main(args + ['--truth', str(truth_path)]) == 0
+    blind, truth = json.loads(scene_path.read_text()), json.loads(truth_path.read_text())
+    assert 'truth' not in blind and truth == with_truth['truth']
+    assert blind['keypoints'] == with_truth['keypoints']
+    expected = generate_scene(CAR, SceneConfig(camera='perspective', noise_px=1.0, outlier_rate=0.3), 0)
+    assert np.allclose(blind['keypoints'], expected.keypoints)
+    assert synth_cli.main(['--model', str(tmp_path / 'none.yaml')]) == 2
+    assert 'none.yaml: file: no such file' in capsys.readouterr().err
+    assert synth_cli.main(args + ['--missing', '0.9']) == 2
+    assert 'missing_rate' in capsys.readouterr().err
