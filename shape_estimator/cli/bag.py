@@ -212,7 +212,7 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
                                                 coefficients=scene.truth.metric_coefficients,
                                                 position=scene.truth.position if metric else None,
                                                 translation_px=scene.truth.translation,
-                                                inliers=scene.truth.inliers))
+                                                inliers=scene.truth.inliers, observed=scene.weights > 0))
                     results.append(DetectionResult(index=d, category=category, solver='ground_truth',
                                                    position=position,
                                                    quaternion=Rotation.from_matrix(scene.truth.rotation).as_quat(),

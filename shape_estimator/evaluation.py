@@ -1,0 +1,603 @@
+"""Evaluation of estimates against ground truth: matching, metrics, report (no ROS).
+
+Inputs are value types built by the tools: :class:`TruthFrame` (from the ground-truth topic of
+a bag synthesized by ``shape-bag synth``) and :class:`EstimatedFrame` (from the node's output
+messages, or from :class:`shape_estimator.pipeline.FrameResult` via :func:`estimated_frame`
+when the estimator runs in-process).
+
+Matching: an estimate belongs to the truth frame with the same stamp (``tolerance_ns`` 0:
+exact, as for header-stamped inputs whose stamp the node carries through; a positive
+tolerance takes the nearest unused estimate within it, for header-less inputs timed by
+their bag timestamps). Within a frame, detections match by position (input order: the node
+reports entry i of every output for input detection i). A truth frame without an estimate
+counts as *missing*; its detections are reported with status 'missing' and no errors, so that
+a bag with gaps is evaluated rather than refused.
+
+Metrics, per detection (Sec. 7 of Yang & Carlone 2020):
+- rotation error: the geodesic angle between estimated and true rotation, degrees;
+- translation error: |p - p*| in metres when both positions are metric (camera optical
+  frame), else the image-plane error |(t_u, t_v) - t*| in pixels (eq. (15)) when the truth has
+  a weak-perspective translation;
+- shape error: "mean l2 distance between the reconstructed shape and the ground-truth shape"
+  (Sec. 7.1, Fig. 1 and 2), in model units, for the metric shapes S(c / sum c) of eq. (9):
+  scale-free, as the weak-perspective coefficients absorb the scale (the pipeline's
+  'normalized' convention);
+- coefficient error: |c / sum c - c* / sum c*|_2;
+- inlier precision and recall of the estimated inlier set against the keypoints that were
+  measured at their true position, both among the observed keypoints (when the estimate
+  carries per-keypoint inliers);
+- certified: the certificate of Theorem 8 (level OK); latency and solve time in ms.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .rotations import rotation_angle_deg
+
+STATUSES = ('certified', 'uncertified', 'failed', 'missing')
+PERCENTILES = (50, 90, 99)
+ERROR_METRICS = ('rotation_error_deg', 'translation_error_m', 'translation_error_px', 'shape_error',
+                 'coefficient_error')
+
+
+class EvaluationError(ValueError):
+    """Unusable evaluation input; the message names the frame and field."""
+
+
+def _array(value, shape=None, dtype=float, what='value'):
+    if value is None:
+        return None
+    array = np.asarray(value, dtype=dtype)
+    if shape is not None and array.shape != shape:
+        raise EvaluationError(f'{what}: expected shape {shape}, got {array.shape}')
+    return array
+
+
+# ---------------------------------------------------------------------------- value types
+@dataclass(frozen=True)
+class TruthDetection:
+    """The truth about one detection. rotation: model -> camera; position (3,): metric, camera
+    optical frame (None without a metric camera); translation_px (2,): weak-perspective image
+    translation of eq. (15) (the weak-perspective approximation under full perspective);
+    inliers (N,): the keypoint was measured at its true image position; observed (N,): it was
+    measured at all (False for missing keypoints, which count neither way)."""
+
+    index: int
+    category: str
+    rotation: np.ndarray
+    coefficients: np.ndarray
+    position: np.ndarray | None = None
+    translation_px: np.ndarray | None = None
+    inliers: np.ndarray | None = None
+    observed: np.ndarray | None = None
+
+    def to_dict(self) -> dict:
+        return {'index': self.index, 'category': self.category,
+                'rotation': np.asarray(self.rotation).tolist(),
+                'coefficients': np.asarray(self.coefficients).tolist(),
+                'position': None if self.position is None else np.asarray(self.position).tolist(),
+                'translation_px': None if self.translation_px is None else np.asarray(self.translation_px).tolist(),
+                'inliers': None if self.inliers is None else [bool(v) for v in self.inliers],
+                'observed': None if self.observed is None else [bool(v) for v in self.observed]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping, where: str = 'detection') -> 'TruthDetection':
+        try:
+            return cls(index=int(data['index']), category=str(data['category']),
+                       rotation=_array(data['rotation'], (3, 3), what=f'{where}.rotation'),
+                       coefficients=_array(data['coefficients'], what=f'{where}.coefficients'),
+                       position=_array(data.get('position'), (3,), what=f'{where}.position'),
+                       translation_px=_array(data.get('translation_px'), (2,), what=f'{where}.translation_px'),
+                       inliers=_array(data.get('inliers'), dtype=bool, what=f'{where}.inliers'),
+                       observed=_array(data.get('observed'), dtype=bool, what=f'{where}.observed'))
+        except KeyError as error:
+            raise EvaluationError(f'{where}: missing field {error.args[0]!r}') from None
+        except (TypeError, ValueError) as error:
+            if isinstance(error, EvaluationError):
+                raise
+            raise EvaluationError(f'{where}: {error}') from None
+
+
+@dataclass(frozen=True)
+class TruthFrame:
+    """One synthesized frame: its stamp (the input's header stamp, or the bag timestamp of a
+    header-less input), its number in the sequence, the scene's outlier rate, the detections."""
+
+    stamp_ns: int
+    frame: int
+    outlier_rate: float
+    detections: tuple = ()
+    models: Mapping = field(default_factory=dict)   # category -> model file, as synthesized
+
+    def to_dict(self) -> dict:
+        return {'stamp_ns': int(self.stamp_ns), 'frame': int(self.frame), 'outlier_rate': float(self.outlier_rate),
+                'models': dict(self.models), 'detections': [d.to_dict() for d in self.detections]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> 'TruthFrame':
+        where = f'truth frame {data.get("frame", "?")}' if isinstance(data, Mapping) else 'truth frame'
+        if not isinstance(data, Mapping):
+            raise EvaluationError(f'{where}: expected a JSON object')
+        try:
+            detections = tuple(TruthDetection.from_dict(d, f'{where}, detection {i}')
+                               for i, d in enumerate(data['detections']))
+            return cls(stamp_ns=int(data['stamp_ns']), frame=int(data['frame']),
+                       outlier_rate=float(data['outlier_rate']), detections=detections,
+                       models=dict(data.get('models') or {}))
+        except KeyError as error:
+            raise EvaluationError(f'{where}: missing field {error.args[0]!r}') from None
+
+
+@dataclass(frozen=True)
+class EstimatedDetection:
+    """What the estimator said about one detection. ``failed``: rejected or solver failure
+    (ERROR status; no pose). position: metric when ``metric``, else (t_u, t_v, 0) pixels.
+    coefficients: any positive scaling (compared after normalization). inliers: (N,) bool
+    when the estimator reports which keypoints it kept; inlier_count otherwise."""
+
+    index: int
+    failed: bool
+    certified: bool = False
+    message: str = ''
+    rotation: np.ndarray | None = None
+    position: np.ndarray | None = None
+    metric: bool = False
+    coefficients: np.ndarray | None = None
+    relative_gap: float = float('nan')
+    solve_ms: float = float('nan')
+    inliers: np.ndarray | None = None
+    inlier_count: int | None = None
+
+
+@dataclass(frozen=True)
+class EstimatedFrame:
+    """All outputs for one input frame. latency_ms: input to output (NaN when unknown)."""
+
+    stamp_ns: int
+    detections: tuple = ()
+    latency_ms: float = float('nan')
+
+
+def estimated_frame(result, stamp_ns: int | None = None) -> EstimatedFrame:
+    """From a pipeline FrameResult (offline evaluation); latency = the frame's processing time."""
+    detections = []
+    for item in result.results:
+        if not item.ok:
+            detections.append(EstimatedDetection(index=item.index, failed=True, message=item.error,
+                                                 solve_ms=item.solve_ms))
+            continue
+        estimate = item.estimate
+        inliers = None if estimate.inliers is None else np.asarray(estimate.inliers, dtype=bool)
+        detections.append(EstimatedDetection(
+            index=item.index, failed=False, certified=item.certified,
+            message=estimate.certificate.reason, rotation=item.rotation, position=np.asarray(item.position),
+            metric=item.metric, coefficients=np.asarray(item.coefficients),
+            relative_gap=float(estimate.certificate.relative_gap), solve_ms=item.solve_ms,
+            inliers=inliers, inlier_count=item.inliers))
+    stamp = result.stamp_ns if stamp_ns is None else stamp_ns
+    return EstimatedFrame(int(stamp), tuple(detections), float(result.process_ms))
+
+
+# ---------------------------------------------------------------------------- metrics
+def normalized_coefficients(coefficients) -> np.ndarray:
+    """c / sum(c): the convex weights of an exemplar model (the scale removed)."""
+    coefficients = np.asarray(coefficients, dtype=float)
+    total = coefficients.sum()
+    if not (np.isfinite(total) and total > 0):
+        return np.full_like(coefficients, np.nan)
+    return coefficients / total
+
+
+def shape_error(estimated_coefficients, true_coefficients, shapes) -> float:
+    """Mean over keypoints of |S_i(c / sum c) - S_i(c* / sum c*)| in model units (eq. (9))."""
+    shapes = np.asarray(shapes, dtype=float)
+    estimated = np.tensordot(normalized_coefficients(estimated_coefficients), shapes, axes=1)
+    true = np.tensordot(normalized_coefficients(true_coefficients), shapes, axes=1)
+    return float(np.mean(np.linalg.norm(estimated - true, axis=1)))
+
+
+def coefficient_error(estimated_coefficients, true_coefficients) -> float:
+    return float(np.linalg.norm(normalized_coefficients(estimated_coefficients)
+                                - normalized_coefficients(true_coefficients)))
+
+
+def inlier_precision_recall(estimated_inliers, true_inliers) -> tuple[float, float]:
+    """Precision |E & T| / |E| and recall |E & T| / |T| (NaN for an empty denominator)."""
+    estimated = np.asarray(estimated_inliers, dtype=bool)
+    true = np.asarray(true_inliers, dtype=bool)
+    both = np.count_nonzero(estimated & true)
+    precision = both / np.count_nonzero(estimated) if estimated.any() else float('nan')
+    recall = both / np.count_nonzero(true) if true.any() else float('nan')
+    return float(precision), float(recall)
+
+
+@dataclass
+class DetectionRecord:
+    """One row of the report (one truth detection)."""
+
+    frame: int
+    stamp_ns: int
+    outlier_rate: float
+    detection: int
+    category: str
+    status: str                       # one of STATUSES
+    message: str = ''
+    rotation_error_deg: float = float('nan')
+    translation_error_m: float = float('nan')
+    translation_error_px: float = float('nan')
+    shape_error: float = float('nan')
+    coefficient_error: float = float('nan')
+    inlier_precision: float = float('nan')
+    inlier_recall: float = float('nan')
+    inliers_estimated: float = float('nan')
+    inliers_true: float = float('nan')
+    relative_gap: float = float('nan')
+    solve_ms: float = float('nan')
+    latency_ms: float = float('nan')
+
+
+def evaluate_detection(truth: TruthDetection, estimate: EstimatedDetection | None, shapes,
+                       record: DetectionRecord) -> DetectionRecord:
+    """Fill ``record`` with the metrics of one estimate against its truth."""
+    if truth.inliers is not None:
+        record.inliers_true = float(np.count_nonzero(truth.inliers))
+    if estimate is None:
+        record.status = 'missing'
+        return record
+    record.solve_ms = estimate.solve_ms
+    record.message = estimate.message
+    if estimate.failed or estimate.rotation is None or not np.all(np.isfinite(estimate.rotation)):
+        record.status = 'failed'
+        return record
+    record.status = 'certified' if estimate.certified else 'uncertified'
+    record.relative_gap = estimate.relative_gap
+    record.rotation_error_deg = rotation_angle_deg(estimate.rotation, truth.rotation)
+    if estimate.position is not None:
+        if estimate.metric and truth.position is not None:
+            record.translation_error_m = float(np.linalg.norm(estimate.position - truth.position))
+        elif not estimate.metric and truth.translation_px is not None:
+            record.translation_error_px = float(np.linalg.norm(estimate.position[:2] - truth.translation_px))
+    if estimate.coefficients is not None:
+        count = len(truth.coefficients)
+        coefficients = np.asarray(estimate.coefficients, dtype=float)[:count]
+        record.coefficient_error = coefficient_error(coefficients, truth.coefficients)
+        if shapes is not None:
+            record.shape_error = shape_error(coefficients, truth.coefficients, shapes)
+    if estimate.inliers is not None:
+        estimated = np.asarray(estimate.inliers, dtype=bool)
+        if truth.observed is not None and len(truth.observed) == len(estimated):
+            estimated = estimated & truth.observed   # a missing keypoint is no one's inlier
+        record.inliers_estimated = float(np.count_nonzero(estimated))
+        if truth.inliers is not None and len(estimated) == len(truth.inliers):
+            record.inlier_precision, record.inlier_recall = inlier_precision_recall(estimated, truth.inliers)
+    elif estimate.inlier_count is not None:
+        record.inliers_estimated = float(estimate.inlier_count)
+    return record
+
+
+# ---------------------------------------------------------------------------- matching
+def match_frames(truth_frames: Sequence[TruthFrame], estimated_frames: Sequence[EstimatedFrame],
+                 tolerance_ns: int = 0) -> tuple[list, list]:
+    """Pairs (truth, estimate or None) in truth order, and the estimates that matched no truth.
+
+    Exact stamps first; with a tolerance, each remaining truth frame takes the nearest unused
+    estimate within ``tolerance_ns``. Two estimates with one stamp: the first is used, the
+    second is left unmatched (and reported as such).
+    """
+    by_stamp = {}
+    unmatched = []
+    for estimate in estimated_frames:
+        if estimate.stamp_ns in by_stamp:
+            unmatched.append(estimate)
+        else:
+            by_stamp[estimate.stamp_ns] = estimate
+    pairs = []
+    used = set()
+    pending = []
+    for truth in truth_frames:
+        estimate = by_stamp.get(truth.stamp_ns)
+        if estimate is not None and truth.stamp_ns not in used:
+            used.add(truth.stamp_ns)
+            pairs.append([truth, estimate])
+        else:
+            pairs.append([truth, None])
+            pending.append(len(pairs) - 1)
+    if tolerance_ns > 0 and pending:
+        free = np.array(sorted(s for s in by_stamp if s not in used), dtype=np.int64)
+        taken = np.zeros(len(free), dtype=bool)
+        for position in pending:
+            if not len(free):
+                break
+            stamp = pairs[position][0].stamp_ns
+            distance = np.where(taken, np.iinfo(np.int64).max, np.abs(free - stamp))
+            best = int(np.argmin(distance))
+            if distance[best] <= tolerance_ns:
+                taken[best] = True
+                used.add(int(free[best]))
+                pairs[position][1] = by_stamp[int(free[best])]
+    unmatched.extend(e for s, e in by_stamp.items() if s not in used)
+    return [tuple(p) for p in pairs], unmatched
+
+
+# ---------------------------------------------------------------------------- evaluation
+def _finite(values) -> np.ndarray:
+    array = np.asarray([v for v in values if v is not None], dtype=float)
+    return array[np.isfinite(array)]
+
+
+def statistics(values) -> dict:
+    """count, mean, median, p90, max of the finite values (None where there are none)."""
+    array = _finite(values)
+    if not array.size:
+        return {'count': 0, 'mean': None, 'median': None, 'p90': None, 'max': None}
+    return {'count': int(array.size), 'mean': float(array.mean()), 'median': float(np.median(array)),
+            'p90': float(np.percentile(array, 90)), 'max': float(array.max())}
+
+
+def percentiles(values) -> dict:
+    array = _finite(values)
+    result = {f'p{p}': (float(np.percentile(array, p)) if array.size else None) for p in PERCENTILES}
+    result['max'] = float(array.max()) if array.size else None
+    result['count'] = int(array.size)
+    return result
+
+
+def _rate(numerator: int, denominator: int):
+    return numerator / denominator if denominator else None
+
+
+@dataclass
+class Evaluation:
+    """Per-detection records and what the evaluation knows about the run."""
+
+    records: list
+    frames_expected: int
+    frames_estimated: int
+    missing_frames: list            # frame numbers with no estimate
+    unmatched_estimates: int = 0    # outputs whose stamp matched no truth frame
+    dropped_frames: int | None = None   # as reported by the node (None: not known)
+    inputs_seen: int | None = None  # input messages in the evaluated bag (None: not known)
+    info: dict = field(default_factory=dict)   # where the data came from, the settings
+    frame_latency_ms: list = field(default_factory=list)
+
+    def summary_of(self, records: Sequence[DetectionRecord]) -> dict:
+        counts = {status: sum(r.status == status for r in records) for status in STATUSES}
+        estimated = counts['certified'] + counts['uncertified']
+        summary = {'detections': len(records), **{f'{s}_detections': n for s, n in counts.items()},
+                   'estimated_detections': estimated,
+                   'certified_rate': _rate(counts['certified'], estimated),
+                   'certified_rate_of_all': _rate(counts['certified'], len(records))}
+        for metric in ERROR_METRICS + ('inlier_precision', 'inlier_recall', 'relative_gap'):
+            summary[metric] = statistics(getattr(r, metric) for r in records)
+        summary['solve_ms'] = percentiles(r.solve_ms for r in records)
+        summary['latency_ms'] = percentiles(r.latency_ms for r in records)
+        return summary
+
+    @property
+    def outlier_rates(self) -> list:
+        return sorted({r.outlier_rate for r in self.records})
+
+    def summary(self) -> dict:
+        overall = self.summary_of(self.records)
+        overall['latency_ms'] = percentiles(self.frame_latency_ms)
+        return {
+            'frames': {'expected': self.frames_expected, 'estimated': self.frames_estimated,
+                       'missing': len(self.missing_frames), 'missing_frame_numbers': list(self.missing_frames),
+                       'dropped_by_node': self.dropped_frames, 'inputs_seen': self.inputs_seen,
+                       'unmatched_estimates': self.unmatched_estimates},
+            'overall': overall,
+            'by_outlier_rate': {f'{rate:g}': self.summary_of([r for r in self.records if r.outlier_rate == rate])
+                                for rate in self.outlier_rates},
+            'info': self.info,
+        }
+
+
+def evaluate(truth_frames: Sequence[TruthFrame], estimated_frames: Sequence[EstimatedFrame],
+             shapes_by_category: Mapping, tolerance_ns: int = 0, dropped_frames: int | None = None,
+             inputs_seen: int | None = None, info: Mapping | None = None) -> Evaluation:
+    """Match (see the module docstring), compute every metric, keep every truth detection.
+
+    ``shapes_by_category``: {category: (K, N, 3)} for the shape error (a category without
+    shapes gets no shape error).
+    """
+    pairs, unmatched = match_frames(truth_frames, estimated_frames, tolerance_ns)
+    records, missing, latencies = [], [], []
+    for truth, estimate in pairs:
+        if estimate is None:
+            missing.append(truth.frame)
+        else:
+            latencies.append(estimate.latency_ms)
+        by_index = {} if estimate is None else {e.index: e for e in estimate.detections}
+        ordered = [] if estimate is None else list(estimate.detections)
+        for position, detection in enumerate(truth.detections):
+            found = by_index.get(detection.index)
+            if found is None and position < len(ordered) and detection.index not in by_index:
+                found = ordered[position]
+            record = DetectionRecord(frame=truth.frame, stamp_ns=truth.stamp_ns, outlier_rate=truth.outlier_rate,
+                                     detection=detection.index, category=detection.category, status='missing',
+                                     latency_ms=estimate.latency_ms if estimate is not None else float('nan'))
+            shapes = shapes_by_category.get(detection.category)
+            records.append(evaluate_detection(detection, found, shapes, record))
+    return Evaluation(records=records, frames_expected=len(truth_frames),
+                      frames_estimated=len(truth_frames) - len(missing), missing_frames=missing,
+                      unmatched_estimates=len(unmatched), dropped_frames=dropped_frames,
+                      inputs_seen=inputs_seen, info=dict(info or {}), frame_latency_ms=latencies)
+
+
+# ---------------------------------------------------------------------------- report
+def _format(value, digits: int = 3, unit: str = '') -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return 'n/a'
+    return f'{value:.{digits}g}{unit}'
+
+
+def _percent(value) -> str:
+    return 'n/a' if value is None else f'{100 * value:.0f} %'
+
+
+def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = None, plots: bool = True) -> str:
+    """The summary a user reads first: how accurate, how often certified, how fast."""
+    summary = evaluation.summary()
+    overall, frames = summary['overall'], summary['frames']
+    info = summary['info']
+    lines = ['# Shape estimation report', '']
+    if info:
+        lines.append(', '.join(f'{key}: {value}' for key, value in info.items() if not isinstance(value, (dict, list))))
+        lines.append('')
+    rotation, shape = overall['rotation_error_deg'], overall['shape_error']
+    translation_m, translation_px = overall['translation_error_m'], overall['translation_error_px']
+    latency, solve = overall['latency_ms'], overall['solve_ms']
+    lines.append(f'- **Accuracy**: rotation error median {_format(rotation["median"])}°, '
+                 f'90th percentile {_format(rotation["p90"])}°; shape error median {_format(shape["median"])} '
+                 '(model units)' + (f'; position error median {_format(translation_m["median"])} m'
+                                    if translation_m['count'] else '')
+                 + (f'; image translation error median {_format(translation_px["median"])} px'
+                    if translation_px['count'] else '') + '.')
+    lines.append(f'- **Certified**: {overall["certified_detections"]} of {overall["estimated_detections"]} '
+                 f'estimates ({_percent(overall["certified_rate"])}); {overall["failed_detections"]} failed, '
+                 f'{overall["missing_detections"]} missing.')
+    lines.append(f'- **Speed**: latency per frame p50 {_format(latency["p50"])} ms, p90 {_format(latency["p90"])} ms, '
+                 f'p99 {_format(latency["p99"])} ms; solver time p50 {_format(solve["p50"])} ms.')
+    dropped = frames['dropped_by_node']
+    lines.append(f'- **Frames**: {frames["estimated"]} of {frames["expected"]} estimated, {frames["missing"]} missing'
+                 + (f', {dropped} dropped by the node' if dropped is not None else '')
+                 + (f', {frames["unmatched_estimates"]} outputs matched no truth frame'
+                    if frames['unmatched_estimates'] else '') + '.')
+    metric = translation_m['count'] > 0
+    position_key, position_unit = ('translation_error_m', 'm') if metric else ('translation_error_px', 'px')
+    lines += ['', '| outlier rate | detections | estimated | certified | failed | missing | rot. err. median (°) | '
+                  f'rot. err. p90 (°) | shape err. median | coef. err. median | position err. median ({position_unit}) | '
+                  'inlier precision | inlier recall | latency p50 (ms) |',
+              '|' + '---:|' * 14]
+    for rate, part in summary['by_outlier_rate'].items():
+        lines.append(f'| {100 * float(rate):.0f} % | {part["detections"]} | {part["estimated_detections"]} | '
+                     f'{_percent(part["certified_rate"])} | {part["failed_detections"]} | {part["missing_detections"]} | '
+                     f'{_format(part["rotation_error_deg"]["median"])} | {_format(part["rotation_error_deg"]["p90"])} | '
+                     f'{_format(part["shape_error"]["median"])} | {_format(part["coefficient_error"]["median"])} | '
+                     f'{_format(part[position_key]["median"])} | '
+                     f'{_format(part["inlier_precision"]["mean"])} | {_format(part["inlier_recall"]["mean"])} | '
+                     f'{_format(part["latency_ms"]["p50"])} |')
+    if report_dir is not None:
+        lines += ['', f'Report: {Path(report_dir) / "report.md"} (JSON: report.json, per detection: detections.csv'
+                      + ('; plots: errors_by_outlier_rate.png, latency_histogram.png, certified_rate.png)'
+                         if plots else ')')]
+    return '\n'.join(lines) + '\n'
+
+
+def _json_ready(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_ready(value.item())
+    return value
+
+
+def write_report(evaluation: Evaluation, directory, plots: bool = True) -> dict:
+    """report.md, report.json, detections.csv and (``plots``) the PNG figures in ``directory``.
+    Returns {name: path} of what was written."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    written = {'markdown': directory / 'report.md', 'json': directory / 'report.json',
+               'csv': directory / 'detections.csv'}
+    written['markdown'].write_text(markdown_summary(evaluation))
+    written['json'].write_text(json.dumps(_json_ready(evaluation.summary()), indent=2) + '\n')
+    names = list(DetectionRecord.__dataclass_fields__)
+    with open(written['csv'], 'w', newline='') as stream:
+        writer = csv.DictWriter(stream, fieldnames=names)
+        writer.writeheader()
+        for record in evaluation.records:
+            row = asdict(record)
+            writer.writerow({k: ('' if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()})
+    if plots:
+        written.update(write_plots(evaluation, directory))
+    return written
+
+
+def write_plots(evaluation: Evaluation, directory) -> dict:
+    """Fig. 2 of the paper (shape error on top, rotation error below, box plots per outlier
+    rate), a latency histogram and the certified rate per outlier rate."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    rates = evaluation.outlier_rates
+    labels = [f'{100 * rate:.0f}' for rate in rates]
+    written = {}
+
+    figure, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for axis, metric, title in ((axes[0], 'shape_error', 'shape error (model units)'),
+                                (axes[1], 'rotation_error_deg', 'rotation error (deg)')):
+        data = [_finite(getattr(r, metric) for r in evaluation.records if r.outlier_rate == rate) for rate in rates]
+        positions = [i for i, d in enumerate(data) if d.size]
+        if positions:
+            axis.boxplot([data[i] for i in positions], positions=positions, widths=0.5)
+        axis.set_ylabel(title)
+        axis.grid(True, axis='y', alpha=0.3)
+    axes[1].set_xticks(range(len(rates)))
+    axes[1].set_xticklabels(labels)
+    axes[1].set_xlabel('outlier rate (%)')
+    axes[1].set_xlim(-0.5, len(rates) - 0.5)
+    figure.suptitle('Errors under increasing outlier rates (cf. Fig. 2 of Yang & Carlone 2020)')
+    figure.tight_layout()
+    written['errors_plot'] = directory / 'errors_by_outlier_rate.png'
+    figure.savefig(written['errors_plot'], dpi=100)
+    plt.close(figure)
+
+    figure, axis = plt.subplots(figsize=(7, 3.5))
+    latency = _finite(evaluation.frame_latency_ms)
+    solve = _finite(r.solve_ms for r in evaluation.records)
+    if latency.size or solve.size:
+        upper = max(latency.max() if latency.size else 0, solve.max() if solve.size else 0)
+        bins = np.linspace(0, upper * 1.05 + 1e-9, 40)
+        if latency.size:
+            axis.hist(latency, bins=bins, alpha=0.7, label='latency per frame')
+        if solve.size:
+            axis.hist(solve, bins=bins, alpha=0.5, label='solver time per detection')
+        axis.legend()
+    axis.set_xlabel('ms')
+    axis.set_ylabel('count')
+    axis.set_title('Latency')
+    figure.tight_layout()
+    written['latency_plot'] = directory / 'latency_histogram.png'
+    figure.savefig(written['latency_plot'], dpi=100)
+    plt.close(figure)
+
+    figure, axis = plt.subplots(figsize=(7, 3.5))
+    certified, estimated = [], []
+    for rate in rates:
+        part = [r for r in evaluation.records if r.outlier_rate == rate]
+        total = len(part)
+        certified.append(100 * sum(r.status == 'certified' for r in part) / total if total else 0)
+        estimated.append(100 * sum(r.status in ('certified', 'uncertified') for r in part) / total if total else 0)
+    x = np.arange(len(rates))
+    axis.bar(x - 0.2, estimated, width=0.4, label='estimated', color='tab:gray')
+    axis.bar(x + 0.2, certified, width=0.4, label='certified', color='tab:green')
+    axis.set_xticks(x)
+    axis.set_xticklabels(labels)
+    axis.set_xlabel('outlier rate (%)')
+    axis.set_ylabel('% of detections')
+    axis.set_ylim(0, 120)
+    axis.legend(loc='upper center', ncol=2)
+    axis.set_title('Certified rate')
+    figure.tight_layout()
+    written['certified_plot'] = directory / 'certified_rate.png'
+    figure.savefig(written['certified_plot'], dpi=100)
+    plt.close(figure)
+    return written
+
+
+def load_truth_frames(items: Iterable[Mapping]) -> list:
+    """TruthFrames from their dicts (e.g. the JSON of the ground-truth topic)."""
+    return [TruthFrame.from_dict(item) for item in items]

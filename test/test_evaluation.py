@@ -1,0 +1,257 @@
+"""shape-eval: metrics against independent computations, offline evaluation of a synthesized
+bag against solving the same scenes directly, and evaluation of recorded node outputs with
+gaps (missing frames, failed detections), all without DDS."""
+import csv
+import json
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+
+from msg_adapters import estimates as estimate_messages
+from shape_estimator.bag import BagWriter, deserialize, read_messages
+from shape_estimator.cli import bag as bag_cli
+from shape_estimator.cli import evaluate as evaluate_cli
+from shape_estimator.detections import Detection, Frame
+from shape_estimator.evaluation import (EstimatedDetection, EstimatedFrame, TruthDetection, TruthFrame, evaluate,
+                                        inlier_precision_recall, match_frames, shape_error)
+from shape_estimator.pipeline import DetectionResult, EstimationPipeline, FrameResult, PipelineConfig
+from shape_estimator.rotations import exp_so3
+from shape_estimator.solvers import make_solver
+from test_bag import regenerate_scenes, small_model, write_small_model
+
+RATES = (0.0, 0.25)
+FRAMES_PER_RATE = 2
+SEED = 11
+NOISE_BOUND = 3.0
+PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+NODE = '/shape_estimator'
+
+
+def angle_deg(ra, rb):
+    """Independent geodesic distance: the rotation angle of Ra^T Rb from its axis-angle vector."""
+    from scipy.spatial.transform import Rotation
+    return float(np.degrees(np.linalg.norm(Rotation.from_matrix(np.asarray(ra).T @ rb).as_rotvec())))
+
+
+def rows_of(report_dir):
+    with open(report_dir / 'detections.csv') as stream:
+        return list(csv.DictReader(stream))
+
+
+def number(text):
+    return float(text) if text != '' else float('nan')
+
+
+@pytest.fixture(scope='module')
+def workspace(tmp_path_factory):
+    directory = tmp_path_factory.mktemp('evaluation')
+    return directory, write_small_model(directory)
+
+
+@pytest.fixture(scope='module')
+def weak_bag(workspace):
+    directory, model_file = workspace
+    path = directory / 'weak'
+    bag_cli.synthesize(path, model_file=model_file, outlier_rates=RATES, frames_per_rate=FRAMES_PER_RATE,
+                       rate_hz=10.0, seed=SEED, camera='weak', noise_px=0.5)
+    return path
+
+
+# ---------------------------------------------------------------------------- metrics
+def test_metrics_against_hand_computed_values():
+    shapes = np.zeros((2, 4, 3))
+    shapes[0, :, 0] = [0.0, 1.0, 2.0, 3.0]
+    shapes[1] = shapes[0]
+    shapes[1, :, 2] = 1.0                      # the second shape is the first lifted by 1
+    # c = (3, 1) -> convex weights (0.75, 0.25): every point lifted by 0.25; truth (1, 0): not
+    # lifted. Scale does not matter (coefficients absorb it under weak perspective).
+    assert shape_error([3.0, 1.0], [2.0, 0.0], shapes) == pytest.approx(0.25)
+    assert inlier_precision_recall([1, 1, 0, 0], [1, 0, 1, 0]) == (0.5, 0.5)
+    precision, recall = inlier_precision_recall([0, 0], [1, 0])
+    assert np.isnan(precision) and recall == 0.0
+
+    rotation = exp_so3([0.0, 0.0, np.radians(30.0)])
+    truth = TruthFrame(100, 0, 0.5, (TruthDetection(0, 'box', np.eye(3), np.array([1.0, 0.0]),
+                                                    position=np.array([0.0, 0.0, 10.0]),
+                                                    inliers=np.array([True, True, False, False]),
+                                                    observed=np.array([True, True, True, False])),))
+    estimate = EstimatedFrame(100, (EstimatedDetection(0, failed=False, certified=True, rotation=rotation,
+                                                       position=np.array([0.3, 0.4, 10.0]), metric=True,
+                                                       coefficients=np.array([3.0, 1.0]),
+                                                       inliers=np.array([True, False, True, True])),), 7.0)
+    evaluation = evaluate([truth], [estimate], {'box': shapes})
+    record = evaluation.records[0]
+    assert record.status == 'certified'
+    assert record.rotation_error_deg == pytest.approx(30.0)
+    assert record.translation_error_m == pytest.approx(0.5)
+    assert record.shape_error == pytest.approx(0.25)
+    assert record.coefficient_error == pytest.approx(np.hypot(0.25, 0.25))
+    # keypoint 3 is missing: not counted as an estimated inlier; estimated {0, 2}, true {0, 1}
+    assert (record.inlier_precision, record.inlier_recall, record.inliers_estimated) == (0.5, 0.5, 2.0)
+    assert evaluation.summary()['overall']['latency_ms']['p50'] == 7.0
+
+
+def test_matching_exact_nearest_and_duplicates():
+    truths = [TruthFrame(stamp, i, 0.0) for i, stamp in enumerate((1000, 2000, 3000, 4000))]
+    estimates = [EstimatedFrame(s) for s in (2000, 2000, 3004, 9000)]
+    pairs, unmatched = match_frames(truths, estimates)
+    assert [None if e is None else e.stamp_ns for _, e in pairs] == [None, 2000, None, None]
+    assert sorted(e.stamp_ns for e in unmatched) == [2000, 3004, 9000]   # the duplicate is not used twice
+    pairs, unmatched = match_frames(truths, estimates, tolerance_ns=10)
+    assert [None if e is None else e.stamp_ns for _, e in pairs] == [None, 2000, 3004, None]
+    assert sorted(e.stamp_ns for e in unmatched) == [2000, 9000]
+
+
+# ---------------------------------------------------------------------------- offline
+def test_offline_evaluation_agrees_with_solving_the_scenes_directly(workspace, weak_bag):
+    directory, model_file = workspace
+    report = directory / 'offline_report'
+    assert evaluate_cli.main([str(weak_bag), '--offline', '--solver', 'shape_sharp', '--noise-bound',
+                              str(NOISE_BOUND), '--report-dir', str(report), '--quiet']) == 0
+    rows = rows_of(report)
+    scenes = regenerate_scenes(small_model(), SEED, RATES, FRAMES_PER_RATE, camera='weak', noise_px=0.5)
+    assert len(rows) == len(scenes)
+    shapes = small_model().shapes
+    solver = make_solver('shape_sharp', shapes, noise_bound=NOISE_BOUND)
+    for row, (scene,) in zip(rows, scenes):
+        # The bag carries float32 pixels; the direct solve sees the same values.
+        keypoints = scene.keypoints.astype(np.float32).astype(float)
+        estimate = solver.solve(keypoints, scene.weights)
+        truth = scene.truth
+        coefficients = estimate.coefficients / estimate.coefficients.sum()
+        expected = {
+            'rotation_error_deg': angle_deg(estimate.rotation, truth.rotation),
+            'translation_error_px': np.linalg.norm(estimate.translation - truth.translation),
+            'shape_error': np.mean(np.linalg.norm(np.tensordot(coefficients, shapes, axes=1) - truth.shape, axis=1)),
+            'coefficient_error': np.linalg.norm(coefficients - truth.metric_coefficients),
+        }
+        kept = np.asarray(estimate.inliers) & (scene.weights > 0)
+        expected['inlier_precision'] = np.count_nonzero(kept & truth.inliers) / np.count_nonzero(kept)
+        expected['inlier_recall'] = np.count_nonzero(kept & truth.inliers) / np.count_nonzero(truth.inliers)
+        for name, value in expected.items():
+            assert number(row[name]) == pytest.approx(value, rel=1e-6, abs=1e-6), name
+        assert row['status'] == ('certified' if estimate.certificate.certified else 'uncertified')
+        assert float(row['outlier_rate']) == scene.config.outlier_rate
+        assert np.isnan(number(row['translation_error_m']))       # weak perspective: no metric position
+    # Clean and 25 % outliers at 0.5 px: Shape# finds the pose (the check that the numbers mean something).
+    assert all(number(r['rotation_error_deg']) < 2.0 for r in rows)
+
+    summary = json.loads((report / 'report.json').read_text())
+    assert summary['frames'] == {'expected': 4, 'estimated': 4, 'missing': 0, 'missing_frame_numbers': [],
+                                 'dropped_by_node': 0, 'inputs_seen': 4, 'unmatched_estimates': 0}
+    errors = [number(r['rotation_error_deg']) for r in rows]
+    assert summary['overall']['rotation_error_deg']['median'] == pytest.approx(np.median(errors))
+    assert summary['overall']['certified_rate'] == pytest.approx(np.mean([r['status'] == 'certified' for r in rows]))
+    assert set(summary['by_outlier_rate']) == {'0', '0.25'}
+    assert summary['info']['solver'] == 'shape_sharp' and summary['info']['metric'] is False
+    for name in ('errors_by_outlier_rate.png', 'latency_histogram.png', 'certified_rate.png'):
+        content = (report / name).read_bytes()
+        assert content.startswith(PNG_SIGNATURE) and len(content) > 5000
+    markdown = (report / 'report.md').read_text()
+    assert '**Accuracy**' in markdown and '**Certified**' in markdown and '**Speed**' in markdown
+
+
+# ---------------------------------------------------------------------------- recorded outputs
+def write_node_outputs(path, frames):
+    """A bag of node outputs as the node publishes them (msg_adapters.estimates): for each
+    (FrameResult, output stamp, receive time) poses and coefficients at t, certificates at t + 1 ms."""
+    with BagWriter(path) as writer:
+        for result, stamp_ns, received_ns in frames:
+            messages = [
+                (f'{NODE}/poses', received_ns, estimate_messages.poses_message(result, stamp_ns)),
+                (f'{NODE}/coefficients', received_ns, estimate_messages.coefficients_message(result, 3)),
+                (f'{NODE}/certificates', received_ns + 1_000_000,
+                 estimate_messages.certificates_message(result, stamp_ns, NODE)),
+            ]
+            for topic, timestamp, message in messages:
+                writer.add_topic(topic, bag_cli.type_name(message))
+                writer.write(topic, timestamp, serialize_message(message))
+        health = estimate_messages.health_message(f'{NODE}: health', estimate_messages.WARN, '',
+                                                  {'frames_dropped': 1, 'solver': 'altern'},
+                                                  frames[-1][2] + 500_000_000)
+        writer.add_topic('/diagnostics', bag_cli.type_name(health))
+        writer.write('/diagnostics', frames[-1][2] + 500_000_000, serialize_message(health))
+
+
+def test_missing_and_failed_estimates_are_reported_not_fatal(workspace, weak_bag):
+    directory, model_file = workspace
+    model = small_model()
+    pipeline = EstimationPipeline({'box': model}, PipelineConfig(solver='altern'))
+    scenes = regenerate_scenes(model, SEED, RATES, FRAMES_PER_RATE, camera='weak', noise_px=0.5)
+    truths = [json.loads(deserialize(m).data) for m in read_messages(weak_bag, ['/ground_truth/scenes'])]
+    outputs, direct = [], {}
+    for number_, ((scene,), truth) in enumerate(zip(scenes, truths)):
+        stamp = truth['stamp_ns']
+        if number_ == 1:
+            continue                                   # the node never answered frame 1
+        if number_ == 3:                               # and rejected the detection of frame 3
+            result = FrameResult(stamp, 'camera', [DetectionResult(index=0, category='box', solver='altern',
+                                                                   error='keypoints: too few')])
+        else:
+            detection = Detection.create('box', scene.keypoints.astype(np.float32).astype(float), scene.weights, 0)
+            result = pipeline.process(Frame(stamp, 'camera', [detection]))
+            direct[number_] = angle_deg(result.results[0].rotation, scene.truth.rotation)
+        outputs.append((result, stamp, stamp + 5_000_000))
+    outputs_bag = directory / 'outputs'
+    write_node_outputs(outputs_bag, outputs)
+
+    report = directory / 'gaps_report'
+    assert evaluate_cli.main([str(weak_bag), str(outputs_bag), '--report-dir', str(report), '--quiet']) == 0
+    summary = json.loads((report / 'report.json').read_text())
+    frames = summary['frames']
+    assert (frames['expected'], frames['estimated'], frames['missing']) == (4, 3, 1)
+    assert frames['missing_frame_numbers'] == [1] and frames['dropped_by_node'] == 1
+    rows = rows_of(report)
+    assert [r['status'] for r in rows][1] == 'missing' and rows[3]['status'] == 'failed'
+    assert rows[3]['message'] == 'keypoints: too few'
+    for number_, error in direct.items():
+        assert number(rows[number_]['rotation_error_deg']) == pytest.approx(error, abs=1e-9)
+        # latency: certificates received 6 ms after the input (bag timestamps)
+        assert number(rows[number_]['latency_ms']) == pytest.approx(6.0)
+    overall = summary['overall']
+    assert (overall['missing_detections'], overall['failed_detections'], overall['estimated_detections']) == (1, 1, 2)
+    assert summary['info']['mode'] == 'live' and summary['info']['solver'] == 'altern'
+
+
+def test_headerless_outputs_match_within_the_tolerance(workspace):
+    directory, model_file = workspace
+    bag = directory / 'float32'
+    bag_cli.synthesize(bag, model_file=model_file, input_type='float32_multi_array', outlier_rates=(0.0,),
+                       frames_per_rate=3, rate_hz=10.0, seed=2, camera='weak')
+    model = small_model()
+    pipeline = EstimationPipeline({'box': model}, PipelineConfig(solver='altern'))
+    scenes = regenerate_scenes(model, 2, (0.0,), 3, camera='weak')
+    outputs = []
+    for message, (scene,) in zip(read_messages(bag, ['/keypoints']), scenes):
+        # The node stamps header-less outputs with its clock at reception: 3 ms after the bag time.
+        stamp = message.timestamp_ns + 3_000_000
+        result = pipeline.process(Frame(None, '', [Detection.create('box', scene.keypoints, scene.weights, 0)]))
+        outputs.append((result, stamp, stamp + 4_000_000))
+    outputs_bag = directory / 'float32_outputs'
+    write_node_outputs(outputs_bag, outputs)
+    report = directory / 'float32_report'
+    assert evaluate_cli.main([str(bag), str(outputs_bag), '--report-dir', str(report), '--quiet', '--no-plots']) == 0
+    rows = rows_of(report)
+    assert [r['status'] for r in rows] == ['uncertified'] * 3
+    # latency of a header-less frame: from the node's reception stamp to the certificates (5 ms)
+    assert [number(r['latency_ms']) for r in rows] == pytest.approx([5.0] * 3)
+    assert not (report / 'certified_rate.png').exists()
+    # A tolerance below the 3 ms offset matches nothing: every frame is missing, nothing fails.
+    assert evaluate_cli.main([str(bag), str(outputs_bag), '--report-dir', str(report), '--quiet', '--no-plots',
+                              '--tolerance-ms', '1']) == 0
+    assert [r['status'] for r in rows_of(report)] == ['missing'] * 3
+
+
+def test_bad_inputs_are_one_line_errors(workspace, weak_bag, capsys):
+    directory, _ = workspace
+    assert evaluate_cli.main([str(weak_bag), '--report-dir', str(directory / 'r')]) == 2
+    assert f'{NODE}/certificates: not in the bag(s)' in capsys.readouterr().err
+    empty = directory / 'no_truth'
+    with BagWriter(empty) as writer:
+        writer.add_topic('/x', 'std_msgs/msg/String')
+    assert evaluate_cli.main([str(empty), '--offline']) == 2
+    error = capsys.readouterr().err
+    assert '/ground_truth/scenes: no ground truth' in error and error.count('\n') == 1
+    assert evaluate_cli.main([str(weak_bag), '--offline', '--model', 'box']) == 2
+    assert '--model: expected CATEGORY=FILE' in capsys.readouterr().err
