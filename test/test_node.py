@@ -1,0 +1,361 @@
+"""Integration: the node as its own process, real DDS on loopback, a test publisher and
+subscribers. Ground truth from shape_estimator.synth; each input type; OK / WARN / ERROR;
+parameter changes through the parameter service; malformed messages; clean shutdown."""
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PolygonStamped, PoseArray
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import CameraInfo, PointCloud2
+from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msg_adapters.camera_info import camera_info_from_intrinsics
+from msg_adapters.estimates import status_values
+from msg_adapters.keypoints import float32_multi_array_from_frame, point_cloud2_from_frame, polygon_stamped_from_frame
+from ros_testing import REPO_ROOT, NodeProcess, TestPeer
+from shape_estimator.detections import Detection, Frame
+from shape_estimator.models import BasisModel, load_model, save_model
+from shape_estimator.rotations import rotation_angle_deg
+from shape_estimator.synth import SceneConfig, generate_scene
+
+pytestmark = pytest.mark.ros
+OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+TIMEOUT_S = 60.0
+CAR = load_model(REPO_ROOT / 'config' / 'models' / 'car.yaml')
+
+
+def toy_model(seed, num_shapes=3, num_points=12, name='toy'):
+    """Exemplar shapes of about 2 m extent; K = 3 keeps Shape# well under a second."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(-1.0, 1.0, size=(num_points, 3))
+    shapes = base[None] + 0.3 * rng.normal(size=(num_shapes, num_points, 3))
+    return BasisModel(name=name, units='m', keypoint_names=tuple(f'k{i}' for i in range(num_points)),
+                      shapes=shapes, edges=((0, 1), (1, 2), (2, 3)))
+
+
+TOY = toy_model(0)
+TOY4 = toy_model(1, num_shapes=4, name='toy4')
+
+
+@pytest.fixture(scope='module')
+def model_files(tmp_path_factory):
+    directory = tmp_path_factory.mktemp('models')
+    save_model(TOY, directory / 'toy.yaml')
+    save_model(TOY4, directory / 'toy4.yaml')
+    (directory / 'broken.yaml').write_text('name: broken\nunits: m\nkeypoints: [a, b, c]\nshapes: [[[0, 0]]]\n')
+    return {'toy': str(directory / 'toy.yaml'), 'toy4': str(directory / 'toy4.yaml'),
+            'broken': str(directory / 'broken.yaml'), 'car': str(REPO_ROOT / 'config' / 'models' / 'car.yaml')}
+
+
+@pytest.fixture(scope='module')
+def peer():
+    participant = TestPeer('test_node_peer')
+    yield participant
+    participant.close()
+
+
+class Estimator:
+    """A node process with the test's publisher on its input and subscribers on its outputs."""
+
+    def __init__(self, peer, name, input_class, parameters):
+        self.name, self.peer = name, peer
+        self.process = NodeProcess(dict(input_qos='reliable', **parameters),
+                                   remaps=[('__node', name), ('keypoints', f'/{name}/keypoints'),
+                                           ('camera_info', f'/{name}/camera_info')]).start()
+        self.poses = peer.subscribe(PoseArray, f'/{name}/poses')
+        self.coefficients = peer.subscribe(Float64MultiArray, f'/{name}/coefficients')
+        self.certificates = peer.subscribe(DiagnosticArray, f'/{name}/certificates')
+        self.markers = peer.subscribe(MarkerArray, f'/{name}/markers')
+        self.input = peer.publisher(input_class, f'/{name}/keypoints')
+        self.camera_info = peer.publisher(CameraInfo, f'/{name}/camera_info')
+        try:
+            peer.wait_for_subscribers(self.input, timeout_s=TIMEOUT_S)
+            for topic in ('poses', 'coefficients', 'certificates', 'markers'):
+                peer.wait_for_publishers(f'/{name}/{topic}', timeout_s=TIMEOUT_S)
+            # Our subscriptions must be matched by the node's publishers too.
+            time.sleep(0.5)
+        except TimeoutError:
+            self.process.close()
+            raise AssertionError(f'node {name} did not come up; its log:\n{self.process.log()}')
+
+    def send(self, message, estimated=True):
+        """Publish one message and return its answer: (certificates, poses, coefficients, markers);
+        the last three are None when the message was rejected as a whole (not ``estimated``)."""
+        counts = [len(c) for c in (self.certificates, self.poses, self.coefficients, self.markers)]
+        self.input.publish(message)
+        try:
+            certificates = self.certificates.wait_for(counts[0] + 1, TIMEOUT_S)[counts[0]]
+            if not estimated:
+                return certificates, None, None, None
+            return (certificates, self.poses.wait_for(counts[1] + 1, TIMEOUT_S)[counts[1]],
+                    self.coefficients.wait_for(counts[2] + 1, TIMEOUT_S)[counts[2]],
+                    self.markers.wait_for(counts[3] + 1, TIMEOUT_S)[counts[3]])
+        except TimeoutError as error:
+            raise AssertionError(f'{error}; node log:\n{self.process.log()}') from None
+
+    def set(self, atomically=False, **values):
+        return self.peer.set_parameters(f'/{self.name}', atomically=atomically, **values)
+
+    def get(self, *names):
+        return self.peer.get_parameters(f'/{self.name}', *names)
+
+
+def weak_scene(model, seed, **overrides):
+    return generate_scene(model, SceneConfig(camera='weak', **overrides), seed)
+
+
+def detection(scene, category, index=0):
+    keypoints = scene.keypoints.copy()
+    keypoints[scene.weights == 0] = np.nan
+    return Detection.create(category, keypoints, scene.weights.copy(), index)
+
+
+def coefficient_rows(message):
+    dims = message.layout.dim
+    return np.array(message.data).reshape(dims[0].size, dims[1].size)
+
+
+def pose_of(message, i):
+    pose = message.poses[i]
+    position = np.array([pose.position.x, pose.position.y, pose.position.z])
+    quaternion = [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
+    return position, quaternion
+
+
+def assert_matches_weak_truth(poses, coefficients, row, scene, atol_px=1e-3):
+    position, quaternion = pose_of(poses, row)
+    np.testing.assert_allclose(position, [*scene.truth.translation, 0.0], atol=atol_px)
+    assert rotation_angle_deg(Rotation.from_quat(quaternion).as_matrix(), scene.truth.rotation) < 1e-2
+    k = len(scene.truth.metric_coefficients)
+    np.testing.assert_allclose(coefficient_rows(coefficients)[row, :k], scene.truth.metric_coefficients, atol=1e-4)
+
+
+def assert_node_stops_cleanly(estimator, sig):
+    code = estimator.process.stop(sig, timeout_s=20.0)
+    log = estimator.process.log()
+    assert code == 0, log
+    assert 'worker joined, node destroyed, shutting down' in log and 'Traceback' not in log, log
+
+
+# ------------------------------------------------------------------ Float32MultiArray, default solver
+@pytest.fixture(scope='module')
+def float_node(peer, model_files):
+    estimator = Estimator(peer, 'estimator_float', Float32MultiArray, dict(
+        categories=['toy', 'car'], model_files=[model_files['toy'], model_files['car']], default_category='toy',
+        noise_bound=3.0))
+    yield estimator
+    estimator.process.close()
+
+
+def test_float32_clean_frames_match_the_truth_and_are_certified(float_node):
+    assert float_node.get('solver') == {'solver': 'shape_sharp'}       # the default
+    scenes = [weak_scene(TOY, seed, missing_rate=0.2) for seed in (10, 11)]
+    message = float32_multi_array_from_frame(Frame(None, '', [detection(s, 'toy', i) for i, s in enumerate(scenes)]))
+    before_ns = time.time_ns()
+    certificates, poses, coefficients, markers = float_node.send(message)
+    assert [s.level for s in certificates.status] == [OK, OK], [s.message for s in certificates.status]
+    for row, scene in enumerate(scenes):
+        assert_matches_weak_truth(poses, coefficients, row, scene)
+        values = status_values(certificates.status[row])
+        assert values['certified'] == 'true' and values['solver'] == 'shape_sharp' and values['category'] == 'toy'
+        assert float(values['relative_gap']) <= 1e-3 and values['inliers'] == '10'
+        assert float(values['lower_bound']) <= float(values['objective']) + 1e-9
+    # No header in the input: the node's clock at reception.
+    stamp_ns = poses.header.stamp.sec * 10 ** 9 + poses.header.stamp.nanosec
+    assert before_ns - 1e9 < stamp_ns < time.time_ns() and poses.header == certificates.header == markers.markers[1].header
+    # layout [detections, K] with K = the largest loaded model (car, 12): toy rows padded with NaN.
+    assert [(d.label, d.size) for d in coefficients.layout.dim] == [('detections', 2), ('coefficients', CAR.num_shapes)]
+    assert np.all(np.isnan(coefficient_rows(coefficients)[:, TOY.num_shapes:]))
+    spheres = [m for m in markers.markers if m.type == Marker.SPHERE_LIST]
+    assert [len(m.points) for m in spheres] == [TOY.num_keypoints] * 2
+
+
+def test_float32_malformed_messages_get_errors_and_the_node_keeps_serving(float_node):
+    def raw(sizes, strides, count, fill=1.0):
+        message = Float32MultiArray()
+        message.layout.dim = [MultiArrayDimension(label='', size=a, stride=b) for a, b in zip(sizes, strides)]
+        message.data = np.full(count, fill, dtype=np.float32)
+        return message
+
+    n = TOY.num_keypoints
+    whole_message_errors = {
+        'layout sizes disagree with the data': (raw([1, n, 3], [3 * n, 3 * n, 3], 3 * n - 1), 'data: has 35 values'),
+        'empty': (Float32MultiArray(), 'layout.dim: has 0 entries'),
+        'strides': (raw([1, n, 3], [3 * n, 3, 3], 3 * n), 'layout.dim[1].stride: is 3'),
+    }
+    for name, (message, words) in whole_message_errors.items():
+        certificates, *_ = float_node.send(message, estimated=False)
+        assert [s.level for s in certificates.status] == [ERROR], name
+        assert words in certificates.status[0].message, (name, certificates.status[0].message)
+    scene = weak_scene(TOY, 12)
+    good = detection(scene, 'toy')
+    nan_scores = Detection.create('toy', good.keypoints, np.where(np.arange(n) == 3, np.nan, 1.0), 0)
+    all_nan = Detection.create('toy', np.full((n, 2), np.nan), np.ones(n), 0)
+    huge = Detection.create('toy', np.where(np.arange(n)[:, None] == 0, -1e9, good.keypoints), good.scores, 0)
+    many = Detection.create('toy', np.ones((10000, 2)), np.ones(10000), 0)
+    detection_errors = {
+        'NaN score': (nan_scores, 'score of keypoint 3 is nan'),
+        'NaN coordinates everywhere': (all_nan, '0 visible keypoints'),
+        'huge negative coordinate': (huge, 'keypoint 0 at (-1e+09'),
+        '10,000 keypoints': (many, '10000 keypoints, but the model of \'toy\' has 12'),
+    }
+    for name, (bad, words) in detection_errors.items():
+        certificates, poses, coefficients, _ = float_node.send(float32_multi_array_from_frame(Frame(None, '', [bad])))
+        assert [s.level for s in certificates.status] == [ERROR], name
+        assert words in certificates.status[0].message, (name, certificates.status[0].message)
+        assert math.isnan(poses.poses[0].position.x) and np.all(np.isnan(coefficient_rows(coefficients)))
+    # A frame mixing good and bad detections keeps the order; the good ones are still estimated.
+    other = weak_scene(TOY, 13)
+    mixed = Frame(None, '', [detection(scene, 'toy', 0), Detection.create('toy', all_nan.keypoints, all_nan.scores, 1),
+                             detection(other, 'toy', 2)])
+    certificates, poses, coefficients, _ = float_node.send(float32_multi_array_from_frame(mixed))
+    assert [s.level for s in certificates.status] == [OK, ERROR, OK]
+    assert_matches_weak_truth(poses, coefficients, 0, scene)
+    assert_matches_weak_truth(poses, coefficients, 2, other)
+    assert math.isnan(poses.poses[1].position.x)
+    assert float_node.process.running()
+
+
+def test_parameter_changes_take_effect_and_bad_ones_are_refused(float_node, model_files):
+    scene = weak_scene(TOY, 14)
+    message = float32_multi_array_from_frame(Frame(None, '', [detection(scene, 'toy')]))
+    # WARN: estimated but not certified (a gap tolerance no solver meets), from the next frame.
+    assert [r.successful for r in float_node.set(gap_tolerance=1e-12)] == [True]
+    certificates, poses, coefficients, _ = float_node.send(message)
+    assert [s.level for s in certificates.status] == [WARN]
+    assert 'exceeds' in certificates.status[0].message and status_values(certificates.status[0])['certified'] == 'false'
+    assert_matches_weak_truth(poses, coefficients, 0, scene)
+    # A local solver: WARN, and the certificate says so.
+    assert [r.successful for r in float_node.set(solver='altern', gap_tolerance=1e-3)] == [True, True]
+    certificates, *_ = float_node.send(message)
+    assert status_values(certificates.status[0])['solver'] == 'altern' and certificates.status[0].level == WARN
+    refused = {
+        'solver': ('magic', 'unknown solver'),
+        'noise_bound': (-1.0, ''),                         # out of the declared range
+        'score_to_weight': ('cubic', 'unknown mapping'),
+        'default_category': ('truck', "'truck' is not in categories"),
+        'model_files': ([model_files['broken'], model_files['car']], 'broken.yaml'),
+        'categories': (['toy'], '2 files for 1 categories'),
+        'input_type': ('point_cloud2', ''),                # read-only
+    }
+    for name, (value, words) in refused.items():
+        result, = float_node.set(**{name: value})
+        assert not result.successful, name
+        assert words in result.reason, (name, result.reason)
+    assert float_node.get('solver', 'noise_bound', 'input_type') == {'solver': 'altern', 'noise_bound': 3.0,
+                                                                     'input_type': 'float32_multi_array'}
+    # A model change (both lists at once): the new model is loaded and used from the next frame.
+    result, = float_node.set(atomically=True, categories=['toy4', 'car'],
+                             model_files=[model_files['toy4'], model_files['car']],
+                             default_category='toy4', solver='shape_sharp')
+    assert result.successful, result.reason
+    scene4 = weak_scene(TOY4, 15)
+    certificates, poses, coefficients, _ = float_node.send(
+        float32_multi_array_from_frame(Frame(None, '', [detection(scene4, 'toy4')])))
+    assert certificates.status[0].level == OK and certificates.status[0].hardware_id == 'toy4'
+    assert_matches_weak_truth(poses, coefficients, 0, scene4)
+    result, = float_node.set(atomically=True, categories=['toy', 'car'],
+                             model_files=[model_files['toy'], model_files['car']],
+                             default_category='toy')
+    assert result.successful, result.reason
+
+
+def test_float32_node_stops_cleanly_on_sigint(float_node):
+    assert_node_stops_cleanly(float_node, signal.SIGINT)
+
+
+# ------------------------------------------------------------------ PointCloud2, metric from parameters
+@pytest.fixture(scope='module')
+def cloud_node(peer, model_files):
+    intrinsics = SceneConfig(camera='perspective', fx=900.0, fy=900.0).intrinsics
+    estimator = Estimator(peer, 'estimator_cloud', PointCloud2, dict(
+        input_type='point_cloud2', categories=['car', 'toy'], model_files=[model_files['car'], model_files['toy']],
+        noise_bound=3.0, fx=intrinsics.fx, fy=intrinsics.fy, cx=intrinsics.cx, cy=intrinsics.cy))
+    yield estimator
+    estimator.process.close()
+
+
+def test_point_cloud2_metric_poses_header_and_unknown_category(cloud_node):
+    config = SceneConfig(camera='perspective', depth=25.0, fx=900.0, fy=900.0, noise_px=0.2)
+    scenes = [generate_scene(TOY, config, seed) for seed in (20, 21)]
+    frame = Frame(1_234_567_890_000_000_123, 'camera_optical_frame',
+                  [detection(scenes[0], 'toy', 4), detection(scenes[1], 'toy', 9)])
+    message = point_cloud2_from_frame(frame, ['car', 'toy'])
+    # A third detection (id 6) whose category index (5) is not in categories.
+    unknown = point_cloud2_from_frame(Frame(0, '', [detection(scenes[0], 'car', 6)]), ['x', 'y', 'z', 'w', 'v', 'car'])
+    message.data = bytes(message.data) + bytes(unknown.data)
+    message.width += unknown.width
+    message.row_step += unknown.row_step
+    certificates, poses, coefficients, markers = cloud_node.send(message)
+    assert [s.level for s in certificates.status] == [OK, ERROR, OK]            # ascending detection id
+    assert [status_values(s)['index'] for s in certificates.status] == ['4', '6', '9']
+    assert 'category index 5 is not in categories (2 entries: car, toy)' in certificates.status[1].message
+    assert (poses.header.stamp.sec, poses.header.stamp.nanosec) == (1_234_567_890, 123)
+    assert poses.header.frame_id == certificates.header.frame_id == 'camera_optical_frame'
+    for row, scene in ((0, scenes[0]), (2, scenes[1])):
+        position, quaternion = pose_of(poses, row)
+        assert np.linalg.norm(position - scene.truth.position) < 0.03 * config.depth
+        assert rotation_angle_deg(Rotation.from_quat(quaternion).as_matrix(), scene.truth.rotation) < 2.0
+        values = status_values(certificates.status[row])
+        assert values['metric'] == 'true' and values['perspective_refined'] == 'true'
+        assert float(values['depth']) == pytest.approx(scene.truth.position[2], rel=0.03)
+        np.testing.assert_allclose(np.nansum(coefficient_rows(coefficients)[row]), 1.0, atol=1e-9)
+    assert math.isnan(poses.poses[1].position.z)
+
+
+def test_point_cloud2_car_detection_with_a_local_solver(cloud_node):
+    # The shipped car model (K = 12) through the fast local solver; the pose is image-accurate.
+    assert [r.successful for r in cloud_node.set(solver='altern')] == [True]
+    config = SceneConfig(camera='perspective', depth=30.0, fx=900.0, fy=900.0, rotation='road')
+    scene = generate_scene(CAR, config, 22)
+    certificates, poses, coefficients, markers = cloud_node.send(
+        point_cloud2_from_frame(Frame(5, 'cam', [detection(scene, 'car')]), ['car', 'toy']))
+    assert certificates.status[0].level == WARN, certificates.status[0].message
+    position, quaternion = pose_of(poses, 0)
+    assert np.linalg.norm(position - scene.truth.position) < 0.05 * config.depth
+    assert rotation_angle_deg(Rotation.from_quat(quaternion).as_matrix(), scene.truth.rotation) < 3.0
+    edges = [m for m in markers.markers if m.type == Marker.LINE_LIST]
+    assert len(edges) == 1 and len(edges[0].points) == 2 * len(CAR.edges)
+    assert_node_stops_cleanly(cloud_node, signal.SIGTERM)
+
+
+# ------------------------------------------------------------------ PolygonStamped, intrinsics from CameraInfo
+@pytest.fixture(scope='module')
+def polygon_node(peer, model_files):
+    estimator = Estimator(peer, 'estimator_polygon', PolygonStamped, dict(
+        input_type='polygon_stamped', categories=['toy'], model_files=[model_files['toy']], default_category='toy',
+        noise_bound=3.0, use_camera_info=True))
+    yield estimator
+    estimator.process.close()
+
+
+def test_polygon_stamped_image_plane_then_metric_from_camera_info(polygon_node):
+    weak = weak_scene(TOY, 30)
+    certificates, poses, coefficients, _ = polygon_node.send(polygon_stamped_from_frame(
+        Frame(77, 'cam', [detection(weak, 'toy')])))
+    assert certificates.status[0].level == OK and status_values(certificates.status[0])['metric'] == 'false'
+    assert_matches_weak_truth(poses, coefficients, 0, weak)
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=820.0, cx=300.0, cy=250.0)
+    polygon_node.camera_info.publish(camera_info_from_intrinsics(config.intrinsics, 1280, 720, 'cam'))
+    scene = generate_scene(TOY, config, 31)
+    message = polygon_stamped_from_frame(Frame(78, 'cam', [detection(scene, 'toy')]))
+    deadline = time.monotonic() + TIMEOUT_S
+    while True:   # CameraInfo and keypoints travel on different topics: wait until it applied
+        certificates, poses, *_ = polygon_node.send(message)
+        if status_values(certificates.status[0]).get('metric') == 'true' or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert status_values(certificates.status[0])['metric'] == 'true'
+    position, quaternion = pose_of(poses, 0)
+    assert np.linalg.norm(position - scene.truth.position) < 0.03 * config.depth
+    assert rotation_angle_deg(Rotation.from_quat(quaternion).as_matrix(), scene.truth.rotation) < 2.0
+    # An empty polygon is rejected as a whole; the node keeps serving.
+    certificates, *_ = polygon_node.send(PolygonStamped(), estimated=False)
+    assert certificates.status[0].level == ERROR and 'polygon.points: is empty' in certificates.status[0].message
+    certificates, *_ = polygon_node.send(message)
+    assert certificates.status[0].level == OK
