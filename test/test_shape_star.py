@@ -105,6 +105,7 @@ def test_sec71_protocol_is_certified_and_accurate(relaxation, num_shapes):
                f'{np.median([row["gap"] for row in rows]):.2e}, worst c error {max(r["c_err"] for r in rows):.2e}, '
                f'worst R error {max(r["R_err"] for r in rows):.3f} deg, mean R error '
                f'{np.mean([r["R_err"] for r in rows]):.3f} deg')
+    print(summary)   # shown with pytest -s
     failing = [row for row in rows if not (row['certified'] and row['gap'] <= GAP_TOLERANCE)]
     assert not failing, f'{summary}; not certified: ' + '; '.join(
         f'trial {r["trial"]} gap {r["gap"]:.2e} status {r["status"]!r} bound active {r["bound_active"]}'
