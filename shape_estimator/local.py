@@ -69,7 +69,7 @@ def altern(problem: NormalizedProblem, coefficients=None, rotation=None, upper=n
     c = mean_shape_coefficients(problem) if coefficients is None else np.asarray(coefficients, float)
     c = np.clip(c, 0.0, upper)
     R = project_rotation(problem, c) if rotation is None else np.asarray(rotation, float)
-    previous = np.inf
+    previous = problem.objective(R, c)
     iterations = 0
     for iterations in range(1, max_iterations + 1):
         c = solve_coefficients(problem, R, upper)

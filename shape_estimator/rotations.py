@@ -30,8 +30,12 @@ def exp_so3(omega) -> np.ndarray:
 
 def rotation_angle_deg(rotation_a, rotation_b) -> float:
     """Geodesic distance between two rotations, in degrees."""
-    cos_angle = (np.trace(np.asarray(rotation_a).T @ np.asarray(rotation_b)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0))))
+    relative = np.asarray(rotation_a).T @ np.asarray(rotation_b)
+    # atan2 of sine and cosine stays accurate near 0 and 180 degrees, where arccos does not.
+    sine = np.linalg.norm([relative[2, 1] - relative[1, 2], relative[0, 2] - relative[2, 0],
+                           relative[1, 0] - relative[0, 1]]) / 2.0
+    cosine = (np.trace(relative) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(sine, cosine)))
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

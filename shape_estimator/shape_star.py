@@ -178,18 +178,24 @@ class ShapeStar:
 
     def _estimate(self, normalized: NormalizedProblem, result: dict, elapsed: float) -> Estimate:
         problem = normalized.problem
-        gap = relative_gap(result['value'], result['lower'], reference=float(result['q'][0]))
+        lower = result['lower']
+        if result['bound_active']:
+            # The relaxation's bound holds for the box problem only; for eq. (11) itself the one
+            # bound we can vouch for is the trivial one (every term of eq. (11) is >= 0).
+            box_lower = lower * normalized.objective_scale
+            lower = 0.0
+        gap = relative_gap(result['value'], lower, reference=float(result['q'][0]))
         certified = gap <= self.gap_tolerance and not result['bound_active']
         if result['bound_active']:
             reason = ('coefficient bound active: the optimum over the box 0 <= c <= coefficient_bound '
-                      'may not be the optimum of eq. (11)')
+                      f'(lower bound {box_lower:.6g} over the box) may not be the optimum of eq. (11)')
         elif certified:
             reason = f'global optimum over 0 <= c <= coefficient_bound, relative gap {gap:.2e}'
         else:
             reason = f'relative gap {gap:.2e} exceeds {self.gap_tolerance:.1e} (solver status {result["status"]})'
         certificate = Certificate(
             certified=bool(certified),
-            lower_bound=result['lower'] * normalized.objective_scale,
+            lower_bound=lower * normalized.objective_scale,
             relative_gap=float(gap),
             eig_ratio=float(result['ratio']),
             rank=int(result['rank']),
