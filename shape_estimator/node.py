@@ -20,6 +20,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
@@ -361,7 +362,7 @@ def main(args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ProblemError, DetectionError, OSError) as error:   # invalid parameters or model files
+    except (ProblemError, DetectionError, OSError, ParameterException) as error:   # bad parameters or model files
         rclpy.logging.get_logger(NODE_NAME).fatal(f'cannot start: {error}')
         status = 1
     finally:

@@ -108,6 +108,12 @@ class NodeProcess:
     def log(self) -> str:
         return self.log_path.read_text(errors='replace') if self.log_path.exists() else ''
 
+    def wait(self, timeout_s: float) -> int:
+        """Wait for the process to exit by itself; returns its exit code."""
+        code = self.process.wait(timeout_s)
+        self._log_file.close()
+        return code
+
     def stop(self, sig=signal.SIGINT, timeout_s: float = 15.0) -> int:
         """Send ``sig`` and wait; escalate to SIGTERM, then SIGKILL. Returns the exit code."""
         if self.process is None:
@@ -123,7 +129,8 @@ class NodeProcess:
                     break
                 except subprocess.TimeoutExpired:
                     continue
-        self._log_file.close()
+        if not self._log_file.closed:
+            self._log_file.close()
         return self.process.returncode
 
     def close(self):

@@ -312,3 +312,21 @@ def test_camera_info_uses_p_then_k():
     message.d = []
     with pytest.raises(ProblemError, match='camera_info: fx: focal length must be > 0'):
         intrinsics_from_camera_info(message)
+
+
+# ---------------------------------------------------------------- node parameters: code, YAML and docs agree
+def test_default_params_file_and_docs_match_the_declared_parameters():
+    import re
+    from pathlib import Path
+
+    import yaml
+
+    from shape_estimator.node import PARAMETERS
+    repo = Path(__file__).resolve().parent.parent
+    values = yaml.safe_load((repo / 'config' / 'params.yaml').read_text())['/**']['ros__parameters']
+    assert values == {name: default for name, (default, _) in PARAMETERS.items()}
+    table = (repo / 'docs' / 'node.md').read_text().split('### Parameters', 1)[1]
+    documented = {name for row in re.findall(r'^\| (`[^|]+`) \|', table, re.M) for name in re.findall(r'`(\w+)`', row)}
+    assert documented == set(PARAMETERS)
+    for name, (_, descriptor) in PARAMETERS.items():
+        assert descriptor.description, name

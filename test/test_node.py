@@ -359,3 +359,20 @@ def test_polygon_stamped_image_plane_then_metric_from_camera_info(polygon_node):
     assert certificates.status[0].level == ERROR and 'polygon.points: is empty' in certificates.status[0].message
     certificates, *_ = polygon_node.send(message)
     assert certificates.status[0].level == OK
+
+
+# ------------------------------------------------------------------ start-up errors
+@pytest.mark.parametrize('parameters, words', [
+    (dict(model_files=['config/models/car.yaml', 'nothere.yaml']), "model_files: model of 'human' (nothere.yaml)"),
+    (dict(input_type='image'), "input_type: unknown input type 'image'"),
+    (dict(noise_bound=-5.0), 'Parameter noise_bound out of range'),
+    (dict(default_category='truck'), "default_category: 'truck' is not in categories"),
+])
+def test_invalid_configuration_exits_with_code_1_naming_the_problem(parameters, words):
+    node = NodeProcess(parameters).start()
+    try:
+        code = node.wait(TIMEOUT_S)
+        log = node.log()
+    finally:
+        node.close()
+    assert code == 1 and 'cannot start: ' in log and words in log and 'Traceback' not in log, log
