@@ -235,9 +235,14 @@ class ShapeEstimatorNode(Node):
             return
         if intrinsics == self._camera_intrinsics:
             return
+        try:
+            pipeline = self._pipeline.reconfigured(intrinsics=intrinsics)
+        except ProblemError as error:   # e.g. a solver refusing the new aspect ratio
+            self.get_logger().error(f'ignoring camera_info: {error}', throttle_duration_sec=self._values['log_throttle_s'])
+            return
         with self._lock:
             self._camera_intrinsics = intrinsics
-            self._pipeline = self._pipeline.reconfigured(intrinsics=intrinsics)
+            self._pipeline = pipeline
         self.get_logger().info(f'intrinsics from camera_info: {intrinsics}')
 
     # ------------------------------------------------------------------ input
