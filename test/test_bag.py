@@ -68,11 +68,11 @@ def test_synthesized_bag_has_standard_metadata_and_cdr(tmp_path, model_file, sto
     assert metadata['message_count'] == 5 * frames
     files = metadata['relative_file_paths']
     assert len(files) == 1 and files[0].endswith(EXTENSIONS[storage]) and (path / files[0]).is_file()
-    # The first message is the first camera_info, 1 ms before the first frame; the last frame
+    # The first message is the first camera_info, 20 ms before the first frame; the last frame
     # is (frames - 1) periods after the first.
     period_ns = int(1e9 / RATE_HZ)
-    assert metadata['starting_time']['nanoseconds_since_epoch'] == START_NS - 1_000_000
-    assert metadata['duration']['nanoseconds'] == (frames - 1) * period_ns + 1_000_000
+    assert metadata['starting_time']['nanoseconds_since_epoch'] == START_NS - 20_000_000
+    assert metadata['duration']['nanoseconds'] == (frames - 1) * period_ns + 20_000_000
     topics = {entry['topic_metadata']['name']: entry for entry in metadata['topics_with_message_count']}
     expected_types = {'/camera_info': 'sensor_msgs/msg/CameraInfo', '/keypoints': 'sensor_msgs/msg/PointCloud2',
                       '/ground_truth/poses': 'geometry_msgs/msg/PoseArray',
@@ -127,7 +127,7 @@ def test_synthesized_bag_has_standard_metadata_and_cdr(tmp_path, model_file, sto
         assert truth['models'] == {'box': model_file}
         camera_info = deserialize_message(by_topic['/camera_info'][number].data,
                                           bag_cli.message_class('sensor_msgs/msg/CameraInfo'))
-        assert by_topic['/camera_info'][number].timestamp_ns == stamp - 1_000_000
+        assert by_topic['/camera_info'][number].timestamp_ns == stamp - 20_000_000
         assert intrinsics_from_camera_info(camera_info) == scenes[0][0].config.intrinsics
         for d, scene in enumerate(frame_scenes):
             detection = frame.detections[d]

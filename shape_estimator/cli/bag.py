@@ -17,7 +17,8 @@ coefficients, per-keypoint inliers, outlier rate). The scene parameters are in m
 under custom_data 'shape_estimator.scene'.
 
 Stamps: every message of a frame has the frame's stamp (start + i / rate); the bag timestamp
-is the same (the camera_info 1 ms earlier, so that a player delivers it first).
+is the same, except for the camera_info, written 20 ms (at most a quarter period) earlier so
+that a node replayed into has the intrinsics before the keypoints.
 Float32MultiArray has no header: its frame is identified by its bag timestamp, which
 equals the truth's stamp_ns in a synthesized bag; see shape-eval for the matching rules.
 
@@ -52,7 +53,9 @@ SYNTH_TOPICS = {
     'truth': '/ground_truth/scenes',
 }
 SYNTH_INPUT_TYPES = ('point_cloud2', 'float32_multi_array')
-CAMERA_INFO_LEAD_NS = 1_000_000
+# camera_info is written this long (at most a quarter period) before its frame, so that a node
+# has the intrinsics before the first keypoints arrive.
+CAMERA_INFO_LEAD_NS = 20_000_000
 DEFAULT_START_STAMP_NS = 1_700_000_000 * 1_000_000_000
 PLAYER_QOS_DEPTH = 100
 RECORDER_QOS_DEPTH = 1000
@@ -182,6 +185,7 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
     rng = np.random.default_rng(seed)
     total = len(configs) * frames_per_rate
     period_ns = int(round(1e9 / rate_hz))
+    camera_info_lead_ns = min(CAMERA_INFO_LEAD_NS, period_ns // 4)
     bar = Progress(total, 'synth', enabled=progress)
     with BagWriter(output, storage=storage, overwrite=overwrite) as writer:
         writer.set_custom_data(SCENE_METADATA_KEY, {
@@ -221,7 +225,7 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
                                          detections=tuple(truth), models={category: model_file})
                 truth_result = FrameResult(stamp_ns, CAMERA_FRAME_ID, results)
                 # A weak-perspective scene has no pinhole camera: no camera_info then.
-                messages = [(SYNTH_TOPICS['camera_info'], stamp_ns - CAMERA_INFO_LEAD_NS, camera_info)
+                messages = [(SYNTH_TOPICS['camera_info'], stamp_ns - camera_info_lead_ns, camera_info)
                             ] if config.camera == 'perspective' else []
                 messages += [
                     (SYNTH_TOPICS['keypoints'], stamp_ns, keypoints),
@@ -235,7 +239,8 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
                 frame_number += 1
                 bar.update()
     return {'bag': str(output), 'storage': storage, 'frames': frame_number, 'input_type': input_type,
-            'duration_s': (frame_number - 1) * period_ns / 1e9 if frame_number else 0.0, 'topics': SYNTH_TOPICS}
+            'duration_s': (frame_number - 1) * period_ns / 1e9 if frame_number else 0.0, 'topics': SYNTH_TOPICS,
+            'scene': base_config.to_dict(), 'intrinsics': intrinsics}
 
 
 # ---------------------------------------------------------------------------- play
@@ -324,8 +329,9 @@ class Recorder:
     graph (polled every 0.1 s). QoS as ``ros2 bag record``: best effort if a publisher offers
     only that, else reliable; transient local only when every publisher is."""
 
-    def __init__(self, node, writer: BagWriter, topics=(), types=None, all_topics: bool = False, exclude=()):
-        self.node, self.writer = node, writer
+    def __init__(self, node, writer: BagWriter, topics=(), types=None, all_topics: bool = False, exclude=(),
+                 log: bool = True):
+        self.node, self.writer, self.log = node, writer, log
         self.wanted = {absolute_topic(t) for t in topics}
         self.types = {absolute_topic(t): m for t, m in (types or {}).items()}
         self.wanted |= set(self.types)
@@ -371,7 +377,8 @@ class Recorder:
                     self.counts[topic] += 1
 
         self.subscriptions[topic] = self.node.create_subscription(cls, topic, store, self._qos(topic), raw=True)
-        self.node.get_logger().info(f'recording {topic} ({msgtype})')
+        if self.log:
+            self.node.get_logger().info(f'recording {topic} ({msgtype})')
 
     def discover(self) -> None:
         for topic, names in self.node.get_topic_names_and_types():

@@ -1,0 +1,265 @@
+"""The demo (``make demo``): synthesize, replay into the node, record, evaluate, report.
+
+    python -m shape_estimator.cli.demo_pipeline [--output-dir out/demo] [--frames-per-rate 5]
+                                                [--rate 0.5] [--solver shape_sharp] [--noise-bound 10]
+
+1. ``shape-bag synth``: a bag of car keypoints from the shipped car model
+   (config/models/car.yaml) seen by a perspective camera on the road, 1 px noise, sweeping
+   outlier rates 0, 10, ..., 70 %, ``--frames-per-rate`` frames each, at ``--rate`` Hz;
+2. the node (``python -m shape_estimator.node``) as its own process, PointCloud2 input,
+   intrinsics from camera_info (and as parameters for the first frame), the default queue (depth 1: frames arriving during a solve
+   replace the one waiting, and are counted as dropped);
+3. ``shape-bag play`` of the bag into it and ``shape-bag record`` of the inputs, the ground
+   truth and the node's outputs (this process, over DDS on loopback only: the Fast DDS profile
+   config/fastdds_localhost.xml and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST);
+4. ``shape-eval`` of the recording; the summary is printed, the report (Markdown, JSON,
+   CSV, plots) written under the output directory.
+
+The play rate is the recorded one: with a solver slower than the frame period the node drops
+frames, and the report says so (missing frames, dropped by the node). Everything is written
+under ``--output-dir`` (out/demo in the repository, ignored by git), replaced on each run.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from ..bag import bag_info
+from ..resources import resolve_share_path
+from ..solvers import SOLVERS
+from . import bag as bag_cli
+from . import evaluate as evaluate_cli
+from .common import InputError, run
+
+NODE = '/shape_estimator'
+DDS_PROFILE = 'config/fastdds_localhost.xml'
+MODEL = 'config/models/car.yaml'
+DEMO_DOMAIN_RANGE = (70, 99)
+DISCOVERY_TIMEOUT_S = 60.0
+HEALTH_WAIT_S = 1.5            # the node reports health once a second: wait for one more report
+OUTPUT_TYPES = {f'{NODE}/poses': 'geometry_msgs/msg/PoseArray',
+                f'{NODE}/coefficients': 'std_msgs/msg/Float64MultiArray',
+                f'{NODE}/certificates': 'diagnostic_msgs/msg/DiagnosticArray',
+                '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+
+
+def loopback_environment() -> dict:
+    """Keep DDS on this machine (unless the caller configured it): the loopback Fast DDS
+    profile, LOCALHOST discovery and a private domain id. Set before rclpy starts."""
+    profile = resolve_share_path(DDS_PROFILE)
+    os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(profile))
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    low, high = DEMO_DOMAIN_RANGE
+    os.environ.setdefault('ROS_DOMAIN_ID', str(low + os.getpid() % (high - low + 1)))
+    os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    return dict(os.environ)
+
+
+class NodeLauncher:
+    """The estimator node as a child process (its output in a log file), stopped by SIGINT
+    (then SIGTERM, SIGKILL if it does not exit)."""
+
+    def __init__(self, parameters: dict, log_path: Path):
+        self.args = [sys.executable, '-m', 'shape_estimator.node', '--ros-args']
+        for name, value in parameters.items():
+            self.args += ['-p', f'{name}:={value}']
+        self.log_path = log_path
+        self.process = None
+
+    def start(self) -> 'NodeLauncher':
+        environment = loopback_environment()
+        # The child imports the same shape_estimator as this process (source tree or installed).
+        package_root = str(Path(__file__).resolve().parents[2])
+        environment['PYTHONPATH'] = os.pathsep.join([package_root] + [p for p in
+                                                    environment.get('PYTHONPATH', '').split(os.pathsep) if p])
+        environment['PYTHONUNBUFFERED'] = '1'
+        self._log = open(self.log_path, 'wb')
+        self.process = subprocess.Popen(self.args, env=environment, stdout=self._log, stderr=subprocess.STDOUT)
+        return self
+
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    def log_tail(self, lines: int = 20) -> str:
+        text = self.log_path.read_text(errors='replace') if self.log_path.exists() else ''
+        return '\n'.join(text.splitlines()[-lines:])
+
+    def stop(self, timeout_s: float = 15.0) -> int:
+        if self.process is None:
+            return 0
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            if self.process.poll() is not None:
+                break
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                continue
+        self._log.close()
+        return self.process.returncode
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(prog='demo_pipeline', description=__doc__.split('\n\n')[0])
+    parser.add_argument('--output-dir', default='out/demo', help='everything goes here (replaced each run)')
+    parser.add_argument('--frames-per-rate', type=int, default=5, help='frames per outlier rate (default 5)')
+    parser.add_argument('--rate', type=float, default=0.5, help='frames per second played (default 0.5)')
+    parser.add_argument('--outlier-rates', default='0,0.1,0.2,0.3,0.4,0.5,0.6,0.7')
+    parser.add_argument('--solver', default='shape_sharp', choices=sorted(SOLVERS))
+    parser.add_argument('--noise-bound', type=float, default=10.0, help='inlier bound in pixels (default 10)')
+    parser.add_argument('--depth', type=float, default=25.0, help='car distance in metres (default 25)')
+    parser.add_argument('--noise-px', type=float, default=1.0)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--queue-depth', type=int, default=1, help="the node's input queue (default 1)")
+    parser.add_argument('--drain-timeout', type=float, default=120.0,
+                        help='after playing, wait at most this long for the node to answer (seconds)')
+    return parser.parse_args(argv)
+
+
+def stage(message: str) -> float:
+    print(f'==> {message}', flush=True)
+    return time.monotonic()
+
+
+def spin(executor) -> None:
+    from rclpy.executors import ExternalShutdownException
+    try:
+        executor.spin()
+    except (ExternalShutdownException, KeyboardInterrupt):
+        pass
+
+
+def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsics, args, log_path: Path) -> dict:
+    """Start the node, play the bag into it while recording inputs and outputs, stop the node."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from ..bag import BagWriter
+
+    # Intrinsics: from camera_info, and the same values as parameters for the first frame (the
+    # node subscribes to camera_info best effort, as camera drivers publish it, so the very
+    # first one can be lost on a new connection).
+    parameters = {'input_type': 'point_cloud2', 'input_qos': 'reliable', 'use_camera_info': 'true',
+                  'fx': intrinsics.fx, 'fy': intrinsics.fy, 'cx': intrinsics.cx, 'cy': intrinsics.cy,
+                  'categories': '[car]', 'model_files': f'[{MODEL}]', 'default_category': 'car',
+                  'solver': args.solver, 'noise_bound': float(args.noise_bound), 'queue_depth': args.queue_depth}
+    node = NodeLauncher(parameters, log_path).start()
+    loopback_environment()
+    rclpy.init()
+    peer = rclpy.create_node('shape_estimator_demo')
+    executor = SingleThreadedExecutor()
+    executor.add_node(peer)
+    spinner = threading.Thread(target=spin, args=(executor,), daemon=True)
+    spinner.start()
+    certificates = f'{NODE}/certificates'
+    result = {}
+    try:
+        input_types = {topic: info.msgtype for topic, info in bag_info(input_bag).topics.items()}
+        with BagWriter(recorded_bag) as writer:
+            recorder = bag_cli.Recorder(peer, writer, types={**input_types, **OUTPUT_TYPES}, log=False)
+            player = bag_cli.Player(peer, input_bag)
+            needed = {topic: 1 for topic in input_types}
+            needed['/keypoints'] = needed['/camera_info'] = 2        # the node and the recorder
+            started = time.monotonic()
+            while not (player.wait_for_subscribers(needed, timeout_s=0.5)
+                       and all(recorder.subscriptions[t].get_publisher_count() >= 1 for t in OUTPUT_TYPES
+                               if t != '/diagnostics')):
+                if not node.running():
+                    raise InputError(f'the node exited (status {node.process.returncode}):\n{node.log_tail()}')
+                if time.monotonic() - started > DISCOVERY_TIMEOUT_S:
+                    raise InputError(f'the node did not connect within {DISCOVERY_TIMEOUT_S:.0f} s:\n{node.log_tail()}')
+            print(f'    node up and connected in {time.monotonic() - started:.1f} s', flush=True)
+
+            done = threading.Event()
+            played = {}
+            thread = threading.Thread(target=lambda: (played.update(player.play()), done.set()), daemon=True)
+            play_started = time.monotonic()
+            thread.start()
+            bar = bag_cli.Progress(frames, 'frames estimated')
+            answered = 0
+            last_answer = time.monotonic()
+            while True:
+                count = recorder.counts[certificates]
+                if count > answered:
+                    bar.update(count - answered)
+                    answered, last_answer = count, time.monotonic()
+                if answered >= frames:
+                    break
+                if done.is_set() and time.monotonic() - max(last_answer, play_started) > args.drain_timeout:
+                    break
+                if not node.running():
+                    raise InputError(f'the node exited (status {node.process.returncode}):\n{node.log_tail()}')
+                if not peer.context.ok():
+                    raise InputError('interrupted')
+                time.sleep(0.2)
+            done.wait()
+            result['play_s'] = time.monotonic() - play_started
+            time.sleep(HEALTH_WAIT_S)
+            result['recorded'] = recorder.close()
+            result['played'] = played
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        spinner.join(5.0)
+        peer.destroy_node()
+        rclpy.try_shutdown()
+        result['node_exit'] = node.stop()
+    return result
+
+
+def main_unchecked(argv=None) -> int:
+    args = parse_args(argv)
+    if args.frames_per_rate < 1:
+        raise InputError('--frames-per-rate: must be >= 1')
+    rates = bag_cli.parse_rates(args.outlier_rates)
+    output = Path(args.output_dir)
+    total_start = time.monotonic()
+    for name in ('input', 'recorded', 'report'):
+        path = output / name
+        if path.exists():
+            shutil.rmtree(path)
+    output.mkdir(parents=True, exist_ok=True)
+    input_bag, recorded_bag, report_dir = output / 'input', output / 'recorded', output / 'report'
+
+    start = stage(f'synthesizing {len(rates)} outlier rates x {args.frames_per_rate} frames of the car model '
+                  f'at {args.rate:g} Hz -> {input_bag}')
+    summary = bag_cli.synthesize(input_bag, model_file=MODEL, outlier_rates=rates,
+                                 frames_per_rate=args.frames_per_rate, rate_hz=args.rate, seed=args.seed,
+                                 camera='perspective', rotation='road', depth=args.depth, noise_px=args.noise_px)
+    frames = summary['frames']
+    print(f'    {frames} frames, {summary["duration_s"]:.0f} s of data ({time.monotonic() - start:.1f} s)', flush=True)
+
+    start = stage(f'starting the node ({args.solver}, noise bound {args.noise_bound:g} px), playing the bag into '
+                  f'it and recording into {recorded_bag}')
+    live = replay_and_record(input_bag, recorded_bag, frames, summary['intrinsics'], args, output / 'node.log')
+    print(f'    played {sum(live["played"].values())} messages in {live["play_s"]:.0f} s; recorded '
+          f'{live["recorded"].get(f"{NODE}/certificates", 0)} outputs for {frames} frames '
+          f'(node exit status {live["node_exit"]}, log {output / "node.log"}) ({time.monotonic() - start:.0f} s)',
+          flush=True)
+
+    start = stage('evaluating the recording')
+    eval_args = evaluate_cli.parse_args([str(recorded_bag), '--report-dir', str(report_dir), '--quiet'])
+    evaluation = evaluate_cli.evaluate_bags(eval_args, show_progress=False)
+    from ..evaluation import markdown_summary, write_report
+    written = write_report(evaluation, report_dir)
+    print(f'    ({time.monotonic() - start:.1f} s)\n', flush=True)
+    print(markdown_summary(evaluation, report_dir))
+    print(f'Demo finished in {time.monotonic() - total_start:.0f} s.')
+    print(f'Report:  {written["markdown"]}\nJSON:    {written["json"]}\nCSV:     {written["csv"]}')
+    print(f'Plots:   {written["errors_plot"]}\n         {written["latency_plot"]}\n         {written["certified_plot"]}')
+    print(f'Bags:    {input_bag} (synthesized), {recorded_bag} (inputs, truth and node outputs)')
+    return 0
+
+
+def main(argv=None) -> int:
+    return run(main_unchecked, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
