@@ -5,7 +5,8 @@ imports rclpy.
 """
 from .certificate import Certificate
 from .estimate import Estimate
+from .gnc import ShapeSharp
 from .problem import NormalizedProblem, ProblemError, ShapeProblem
 from .shape_star import ShapeStar
 
-__all__ = ['Certificate', 'Estimate', 'NormalizedProblem', 'ProblemError', 'ShapeProblem', 'ShapeStar']
+__all__ = ['Certificate', 'Estimate', 'NormalizedProblem', 'ProblemError', 'ShapeProblem', 'ShapeSharp', 'ShapeStar']

@@ -17,18 +17,22 @@ import numpy as np
 from .certificate import Certificate
 from .estimate import Estimate
 from .local import altern, refine
-from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
+from .problem import (NormalizedProblem, ProblemError, ShapeProblem, minimum_visible_keypoints,
+                      validate_basis, validate_parameters)
 from .shape_star import ShapeStar
 from .solvers import estimate_from_normalized
 
 INNER_SOLVERS = ('local', 'shape_star')
+# Noise-bound multipliers of the continuation retried after a collapse (loose to exact).
+COLLAPSE_RETRY_BOUND_FACTORS = (10.0, 3.0, 1.0)
 
 
 def gnc_weights(residuals_sq: np.ndarray, noise_bound_sq: float, mu: float) -> np.ndarray:
     """The closed-form weight update eq. (A40) for the TLS surrogate eq. (A33)."""
     lower = mu / (mu + 1.0) * noise_bound_sq
     upper = (mu + 1.0) / mu * noise_bound_sq
-    weights = np.sqrt(noise_bound_sq * mu * (mu + 1.0) / np.maximum(residuals_sq, 1e-300)) - mu
+    with np.errstate(over='ignore'):   # r = 0 gives inf here, replaced by 1 below
+        weights = np.sqrt(noise_bound_sq * mu * (mu + 1.0) / np.maximum(residuals_sq, 1e-300)) - mu
     weights = np.where(residuals_sq <= lower, 1.0, weights)
     weights = np.where(residuals_sq >= upper, 0.0, weights)
     return np.clip(weights, 0.0, 1.0)
@@ -58,13 +62,18 @@ class ShapeSharp:
     surrogate convex for the first residuals, and growth 1.4 trades speed against the risk of
     freezing weights too early. Stops when the weights are binary and the TLS cost no longer
     changes, or after max_iterations.
+    retry_on_collapse: at high outlier rates GNC sometimes keeps only a near-minimal subset
+    that the model fits exactly; it then runs again with a graduated noise bound
+    (COLLAPSE_RETRY_BOUND_FACTORS) and keeps the lower TLS cost. A result that is still
+    collapsed is returned uncertified, without the (slow, meaningless) final SDP.
     """
 
     name = 'shape_sharp'
 
     def __init__(self, basis, noise_bound: float, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
                  inner_solver: str = 'local', mu_growth: float = 1.4, max_iterations: int = 100,
-                 tolerance: float = 1e-6, inlier_threshold: float = 0.5, **shape_star_options):
+                 tolerance: float = 1e-6, inlier_threshold: float = 0.5, retry_on_collapse: bool = True,
+                 **shape_star_options):
         self.basis = validate_basis(basis)
         if not (np.isfinite(noise_bound) and noise_bound > 0):
             raise ProblemError('noise_bound', f'must be a positive number of pixels, got {noise_bound}')
@@ -82,6 +91,7 @@ class ShapeSharp:
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         self.inlier_threshold = float(inlier_threshold)
+        self.retry_on_collapse = bool(retry_on_collapse)
         self.certifier = ShapeStar(self.basis, alpha=alpha, sx=sx, sy=sy, **shape_star_options)
         self.alpha, self.sx, self.sy = self.certifier.alpha, self.certifier.sx, self.certifier.sy
 
@@ -105,14 +115,12 @@ class ShapeSharp:
         residuals_sq = np.sum(problem.residuals(rotation, translation, coefficients) ** 2, axis=1)
         return rotation, coefficients, residuals_sq
 
-    def solve_problem(self, problem: ShapeProblem) -> Estimate:
-        start = time.perf_counter()
+    def _gnc_pass(self, problem: ShapeProblem, noise_sq: float, weights, state):
+        """Algorithm 1 from the given weights: inner solve, residuals, eq. (A40), mu growth.
+        Returns (weights, state = (R, c), iterations, TLS cost eq. (27))."""
         prior = problem.weights
-        noise_sq = self.noise_bound ** 2
-        weights = np.ones_like(prior)
-        state = None
         mu = None
-        previous_cost = np.inf
+        previous_cost = cost = np.inf
         iterations = 0
         for iterations in range(1, self.max_iterations + 1):
             try:
@@ -122,16 +130,55 @@ class ShapeSharp:
             state = (rotation, coefficients)
             if mu is None:
                 mu = initial_mu(residuals_sq[prior > 0], noise_sq)
-            weights = gnc_weights(residuals_sq, noise_sq, mu)
+            weights = np.where(prior > 0, gnc_weights(residuals_sq, noise_sq, mu), 0.0)
             cost = tls_objective(residuals_sq, noise_sq, prior)
             binary = np.all(np.minimum(weights, 1.0 - weights) < 1e-6)
             if binary and abs(previous_cost - cost) <= self.tolerance * max(cost, 1e-300):
                 break
             previous_cost = cost
             mu *= self.mu_growth
-        inliers = (weights > self.inlier_threshold) & (prior > 0)
+        return weights, state, iterations, cost
+
+    def _collapsed(self, problem: ShapeProblem, weights) -> bool:
+        """GNC's typical failure at high outlier rates: it keeps a near-minimal subset that the
+        K-shape model fits exactly. Fewer than twice the minimal number of keypoints is suspect."""
+        kept = np.count_nonzero((weights > self.inlier_threshold) & (problem.weights > 0))
+        return kept < 2 * minimum_visible_keypoints(problem.num_shapes)
+
+    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+        start = time.perf_counter()
+        noise_sq = self.noise_bound ** 2
+        weights, state, iterations, cost = self._gnc_pass(problem, noise_sq, np.ones_like(problem.weights), None)
+        if self.retry_on_collapse and self._collapsed(problem, weights):
+            # Deterministic retry: graduate the noise bound too (continuation from a loose bound,
+            # binarizing the weights between stages), and keep whichever result has the lower
+            # TLS cost eq. (27).
+            retry_weights, retry_state = np.ones_like(problem.weights), None
+            for factor in COLLAPSE_RETRY_BOUND_FACTORS:
+                retry_weights, retry_state, used, retry_cost = self._gnc_pass(
+                    problem, noise_sq * factor ** 2, retry_weights, retry_state)
+                iterations += used
+                if factor != COLLAPSE_RETRY_BOUND_FACTORS[-1]:
+                    retry_weights = np.where(retry_weights > self.inlier_threshold, 1.0, 0.0)
+            if retry_state is not None and retry_cost < cost:
+                weights, state, cost = retry_weights, retry_state, retry_cost
+        inliers = (weights > self.inlier_threshold) & (problem.weights > 0)
+        if self._collapsed(problem, weights):
+            return self._uncertified(problem, weights, inliers, iterations, state, start,
+                                     f'GNC kept {np.count_nonzero(inliers)} inliers, fewer than twice the '
+                                     'minimal set: an exact fit of a few keypoints, not trusted')
         final_weights = np.where(inliers, 1.0, 0.0)
         return self._final_estimate(problem, final_weights, inliers, weights, iterations, state, start)
+
+    def _uncertified(self, problem, weights, inliers, iterations, state, start, reason):
+        """The last GNC iterate, reported with an honest 'not certified'."""
+        kept = problem.weights * weights if np.any(problem.weights * weights > 0) else problem.weights
+        normalized = NormalizedProblem.from_problem(ShapeProblem(
+            problem.keypoints, problem.basis, kept, problem.alpha, problem.sx, problem.sy))
+        return estimate_from_normalized(
+            normalized, normalized.to_normalized_coefficients(state[1]), state[0],
+            Certificate.none(reason), self.name, time.perf_counter() - start,
+            inliers=inliers, weights=weights, iterations=iterations, inner_solver=self.inner_solver)
 
     def _final_estimate(self, problem, final_weights, inliers, weights, iterations, state, start):
         """Shape* on the final weights: its certificate is the one Shape# reports."""
@@ -143,13 +190,8 @@ class ShapeSharp:
         except ProblemError as error:
             if state is None:
                 raise
-            kept = problem.weights * weights if np.any(problem.weights * weights > 0) else problem.weights
-            normalized = NormalizedProblem.from_problem(ShapeProblem(
-                problem.keypoints, problem.basis, kept, problem.alpha, problem.sx, problem.sy))
-            return estimate_from_normalized(
-                normalized, normalized.to_normalized_coefficients(state[1]), state[0],
-                Certificate.none(f'too few inliers to certify ({error})'), self.name,
-                time.perf_counter() - start, **extra)
+            return self._uncertified(problem, weights, inliers, iterations, state, start,
+                                     f'too few inliers to certify ({error})')
         estimate = self.certifier.solve_problem(final, initial_guess=state)
         return Estimate(rotation=estimate.rotation, translation=estimate.translation,
                         coefficients=estimate.coefficients, objective=estimate.objective,
