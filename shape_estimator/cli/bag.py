@@ -366,8 +366,9 @@ class Recorder:
             self.node.get_logger().warning(f'not recording {topic}: {error}')
             self.exclude.add(topic)
             return
-        self.writer.add_topic(topic, msgtype)
-        self.counts[topic] = 0
+        with self.lock:   # the writer is shared with the callbacks of topics already recorded
+            self.writer.add_topic(topic, msgtype)
+            self.counts[topic] = 0
 
         def store(data, topic=topic):
             stamp = self.node.get_clock().now().nanoseconds
@@ -397,6 +398,9 @@ class Recorder:
         with self.lock:
             self.closed = True
         self.timer.cancel()
+        self.node.destroy_timer(self.timer)
+        for subscription in self.subscriptions.values():
+            self.node.destroy_subscription(subscription)
         return dict(self.counts)
 
 

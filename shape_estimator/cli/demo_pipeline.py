@@ -119,13 +119,35 @@ def parse_args(argv):
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--queue-depth', type=int, default=1, help="the node's input queue (default 1)")
     parser.add_argument('--drain-timeout', type=float, default=120.0,
-                        help='after playing, wait at most this long for the node to answer (seconds)')
+                        help='after the last frame, wait at most this long for the node to finish (seconds)')
     return parser.parse_args(argv)
 
 
 def stage(message: str) -> float:
     print(f'==> {message}', flush=True)
     return time.monotonic()
+
+
+class NodeHealth:
+    """The node's own counts, from its health reports on /diagnostics."""
+
+    def __init__(self, peer):
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.processed = self.dropped = self.rejected = 0
+        peer.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
+
+    def _on_diagnostics(self, message) -> None:
+        for status in message.status:
+            if status.name == f'{NODE}: health':
+                values = {kv.key: kv.value for kv in status.values}
+                self.processed = int(values.get('frames_processed', 0))
+                self.dropped = int(values.get('frames_dropped', 0))
+                self.rejected = int(values.get('messages_rejected', 0))
+
+    @property
+    def accounted(self) -> int:
+        """Frames the node has finished with: estimated, dropped or rejected."""
+        return self.processed + self.dropped + self.rejected
 
 
 def spin(executor) -> None:
@@ -177,33 +199,42 @@ def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsi
                     raise InputError(f'the node did not connect within {DISCOVERY_TIMEOUT_S:.0f} s:\n{node.log_tail()}')
             print(f'    node up and connected in {time.monotonic() - started:.1f} s', flush=True)
 
-            done = threading.Event()
-            played = {}
-            thread = threading.Thread(target=lambda: (played.update(player.play()), done.set()), daemon=True)
+            health = NodeHealth(peer)
+            finished = {}
+
+            def play():
+                finished['counts'] = player.play()
+                finished['seconds'] = time.monotonic() - play_started
+
+            thread = threading.Thread(target=play, daemon=True)
             play_started = time.monotonic()
             thread.start()
-            bar = bag_cli.Progress(frames, 'frames estimated')
-            answered = 0
-            last_answer = time.monotonic()
+            bar = bag_cli.Progress(frames, 'frames done (estimated or dropped)')
+            done = 0
             while True:
-                count = recorder.counts[certificates]
-                if count > answered:
-                    bar.update(count - answered)
-                    answered, last_answer = count, time.monotonic()
-                if answered >= frames:
+                # Done when the node has answered or dropped every frame, by its own count
+                # (so that its last health report, recorded too, covers the whole run).
+                accounted = max(health.accounted, recorder.counts[certificates])
+                if accounted > done:
+                    bar.update(accounted - done, note=f'{recorder.counts[certificates]} estimated, '
+                                                      f'{health.dropped} dropped')
+                    done = accounted
+                if health.accounted >= frames:
                     break
-                if done.is_set() and time.monotonic() - max(last_answer, play_started) > args.drain_timeout:
+                if 'seconds' in finished and time.monotonic() - play_started - finished['seconds'] > args.drain_timeout:
+                    print(f'    the node did not finish within --drain-timeout {args.drain_timeout:g} s after '
+                          'the last frame; evaluating what it answered', flush=True)
                     break
                 if not node.running():
                     raise InputError(f'the node exited (status {node.process.returncode}):\n{node.log_tail()}')
                 if not peer.context.ok():
                     raise InputError('interrupted')
                 time.sleep(0.2)
-            done.wait()
-            result['play_s'] = time.monotonic() - play_started
+            thread.join()
+            result['play_s'] = finished['seconds']
+            result['played'] = finished['counts']
             time.sleep(HEALTH_WAIT_S)
             result['recorded'] = recorder.close()
-            result['played'] = played
     finally:
         executor.shutdown(timeout_sec=5.0)
         spinner.join(5.0)
