@@ -73,6 +73,9 @@ PARAMETERS = {
                              'robust_altern, bnb_l1).', 0.01, 1e4, 10.0),
     'alpha': _floating('Lasso weight on the shape coefficients, eq. (11).', 0.0, 1e9, 0.0),
     'gap_tolerance': _floating('Largest relative duality gap, eq. (24), that counts as certified.', 1e-12, 0.5, 1e-3),
+    'certify_time_limit_s': _floating('Time budget of each SDP solve of Shape* / Shape# (SCS); an estimate '
+                                      'whose certificate is not reached in time is published as WARN. 0 = none.',
+                                      0.0, 3600.0, 1.0),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
@@ -95,7 +98,8 @@ PARAMETERS = {
                                      0.0, 60.0, 0.0),
 }
 # Parameters that shape the pipeline (a change rebuilds it, re-using what it can).
-PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'score_threshold', 'score_to_weight',
+PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certify_time_limit_s',
+                       'score_threshold', 'score_to_weight',
                        'min_visible_keypoints', 'coefficient_output', 'max_pixel_coordinate')
 
 

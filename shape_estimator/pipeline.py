@@ -77,6 +77,7 @@ class PipelineConfig:
     noise_bound: float = 10.0            # pixels: cbar of eq. (27), robust solvers only
     alpha: float = 0.0                   # lasso weight of eq. (11)
     gap_tolerance: float = 1e-3          # relative gap eq. (24) that counts as certified
+    certify_time_limit_s: float = 0.0    # SCS time budget per SDP solve (certifiable solvers); 0 = none
     score_threshold: float = 0.0         # keypoints with score <= threshold get weight 0
     score_to_weight: str = 'binary'      # a key of SCORE_TO_WEIGHT
     min_visible_keypoints: int = 0       # 0: the least that determines the unknowns
@@ -94,6 +95,8 @@ class PipelineConfig:
             raise ProblemError('alpha', f'must be >= 0, got {self.alpha}')
         if not 0 < self.gap_tolerance < 1:
             raise ProblemError('gap_tolerance', f'must be in (0, 1), got {self.gap_tolerance}')
+        if not (np.isfinite(self.certify_time_limit_s) and self.certify_time_limit_s >= 0):
+            raise ProblemError('certify_time_limit_s', f'must be >= 0, got {self.certify_time_limit_s}')
         if not (np.isfinite(self.score_threshold) and self.score_threshold >= 0):
             raise ProblemError('score_threshold', f'must be >= 0, got {self.score_threshold}')
         if self.score_to_weight not in SCORE_TO_WEIGHT:
@@ -116,6 +119,8 @@ class PipelineConfig:
             arguments['noise_bound'] = self.noise_bound
         if self.solver in CERTIFIABLE_SOLVERS:
             arguments['gap_tolerance'] = self.gap_tolerance
+            if self.certify_time_limit_s > 0:
+                arguments['time_limit_s'] = self.certify_time_limit_s
         arguments.update(dict(self.solver_options))
         return arguments
 
