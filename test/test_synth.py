@@ -3,6 +3,7 @@ shipped car model."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,8 @@ import pytest
 from shape_estimator.cli import synth as synth_cli
 from shape_estimator.models import load_model
 from shape_estimator.problem import ProblemError, ShapeProblem
+from shape_estimator.rotations import rotation_angle_deg
+from shape_estimator.shape_star import ShapeStar
 from shape_estimator.synth import LEVEL_VIEW, SceneConfig, generate_scene, road_rotation
 
 REPOSITORY = Path(__file__).resolve().parent.parent
@@ -220,3 +223,66 @@ def test_cli_writes_scene_and_truth(tmp_path, capsys):
     assert 'none.yaml: file: no such file' in capsys.readouterr().err
     assert synth_cli.main(args + ['--missing', '0.9']) == 2
     assert 'missing_rate' in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ Shape* on the car model
+# Exemplar vehicles are highly correlated (singular values of the stacked car shapes span
+# 40 to 0.04), so individual coefficients are poorly identifiable while the 3D shape is well
+# determined: the tests measure the shape error (mean 3D keypoint distance over the shape's mean
+# distance to its centroid) and check the coefficients only through their sum, the scale.
+# Measured (seeds 0-3, uniform rotations, weak perspective, s = 66.7 px/m, 26 keypoints):
+# noise-free: rotation error < 1e-4 deg, shape error < 1e-5; 1 px noise: rotation 0.20-0.71 deg,
+# shape error 0.006-0.011, scale within 1.2 %, the largest coefficient error 0.15-0.22.
+# SCS needs about 10^5 iterations on this basis before the Shape* relaxation certifies (tight:
+# relative gap 2.3e-4, eigenvalue ratio 1.7e9 on the noisy seed 0, 680 s on a loaded 2-core
+# machine); with the default 20000 iterations it stops at 'solved (inaccurate)' with gaps of
+# 10 to 10^3. The fast test therefore runs Shape* with a time limit and checks what it must get
+# right without converging (the polished pose and shape, a valid lower bound); the certification
+# test runs on request: SHAPE_ESTIMATOR_SLOW_TESTS=1.
+SLOW_TESTS = os.environ.get('SHAPE_ESTIMATOR_SLOW_TESTS') == '1'
+
+
+def relative_shape_error(estimated, true) -> float:
+    return float(np.mean(np.linalg.norm(estimated - true, axis=1))
+                 / np.mean(np.linalg.norm(true - true.mean(axis=0), axis=1)))
+
+
+def check_recovery(estimate, scene, rotation_deg, shape_error):
+    truth = scene.truth
+    assert rotation_angle_deg(estimate.rotation, truth.rotation) < rotation_deg
+    # eq. (11) coefficients carry the weak-perspective scale: the metric shape is S(c) / s
+    assert relative_shape_error(estimate.shape(CAR.shapes) / truth.scale, truth.shape) < shape_error
+    assert abs(estimate.coefficients.sum() / truth.scale - 1.0) < max(shape_error, 1e-6) * 2
+
+
+@pytest.fixture(scope='module')
+def time_limited_shape_star():
+    return ShapeStar(CAR.shapes, time_limit_s=3.0)
+
+
+@pytest.mark.parametrize('noise_px, rotation_deg, shape_error', [(0.0, 1e-3, 1e-4), (1.0, 1.0, 0.02)])
+def test_shape_star_recovers_car_pose_and_shape(time_limited_shape_star, noise_px, rotation_deg, shape_error):
+    scene = generate_scene(CAR, SceneConfig(camera='weak', noise_px=noise_px), 2)
+    estimate = time_limited_shape_star.solve(scene.keypoints, scene.weights)
+    check_recovery(estimate, scene, rotation_deg, shape_error)
+    # whatever SCS reached, the lower bound is valid: at most the objective at the true pose
+    truth = scene.truth
+    problem = ShapeProblem.create(scene.keypoints, scene.basis, scene.weights)
+    true_objective = problem.objective(truth.rotation, truth.translation, truth.coefficients)
+    assert not estimate.certificate.coefficient_bound_active
+    assert estimate.certificate.lower_bound <= true_objective + 1e-9
+    assert estimate.objective <= true_objective + 1e-9          # at least as good as the truth
+    if estimate.certificate.certified:
+        assert estimate.certificate.relative_gap <= estimate.certificate.gap_tolerance
+
+
+@pytest.mark.skipif(not SLOW_TESTS, reason='about 10 minutes per solve: set SHAPE_ESTIMATOR_SLOW_TESTS=1')
+@pytest.mark.parametrize('noise_px, rotation_deg, shape_error', [(0.0, 1e-3, 1e-4), (1.0, 1.0, 0.02)])
+def test_shape_star_certifies_on_the_car_model(noise_px, rotation_deg, shape_error):
+    solver = ShapeStar(CAR.shapes, max_iters=200000)
+    scene = generate_scene(CAR, SceneConfig(camera='weak', noise_px=noise_px), 0)
+    estimate = solver.solve(scene.keypoints, scene.weights)
+    certificate = estimate.certificate
+    assert certificate.certified, certificate.to_dict()
+    assert certificate.relative_gap <= 1e-3 and not certificate.coefficient_bound_active
+    check_recovery(estimate, scene, rotation_deg, shape_error)
