@@ -29,7 +29,7 @@ test: setup
 	$(RUN_ENV) $(PY) -m pytest -q test
 
 demo: setup
-	$(RUN_ENV) $(PY) -m shape_estimator.cli.demo
+	$(RUN_ENV) $(PY) -m shape_estimator.cli.demo_pipeline
 
 bench: setup
 	$(RUN_ENV) $(PY) bench/run_all.py

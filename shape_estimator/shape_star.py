@@ -130,11 +130,15 @@ class ShapeStar:
         q = relaxation.objective_vector(normalized)
         reference = float(q[0])
         warm = None
-        if initial_guess is not None and self._last_dual is not None:
-            guess_c = np.clip(normalized.to_normalized_coefficients(initial_guess[1]), 0.0, 1.0)
-            x = relaxation.moment_vector(guess_c, initial_guess[0])
-            warm = (x, self._last_dual, relaxation.b - relaxation.A @ x)
         best = None
+        if initial_guess is not None:
+            guess_c = np.clip(normalized.to_normalized_coefficients(initial_guess[1]), 0.0, 1.0)
+            # The guess is a feasible point too: when SCS stops early its rounding can be worse.
+            best = dict(self._candidate(normalized, q, guess_c, initial_guess[0]),
+                        lower=float('-inf'), status='initial guess', ratio=float('nan'), rank=0)
+            if self._last_dual is not None:
+                x = relaxation.moment_vector(guess_c, initial_guess[0])
+                warm = (x, self._last_dual, relaxation.b - relaxation.A @ x)
         for stage in range(len(self._stages)):
             solution = self._run_scs(stage, q, warm)
             if np.all(np.isfinite(solution['y'])):
@@ -162,6 +166,11 @@ class ShapeStar:
         else:
             coefficients, rotation = np.zeros(K), np.eye(3)
             ratio, rank = float('nan'), 0
+        candidate = self._candidate(normalized, q, coefficients, rotation)
+        return dict(candidate, lower=lower, status=status, ratio=ratio, rank=rank)
+
+    def _candidate(self, normalized: NormalizedProblem, q: np.ndarray, coefficients, rotation) -> dict:
+        """A feasible point of the box problem, polished, with the coefficient-bound check."""
         value = normalized.objective(rotation, coefficients)
         if self.polish:
             polished = refine(normalized, coefficients, rotation, upper=1.0)
@@ -173,8 +182,7 @@ class ShapeStar:
             outside = refine(normalized, coefficients, rotation, upper=np.inf, max_iterations=20)
             bound_active = bool(np.any(outside.coefficients > 1.0)
                                 and outside.objective < value - 1e-9 * max(value, q[0]))
-        return dict(lower=lower, status=status, coefficients=coefficients, rotation=rotation,
-                    value=value, ratio=ratio, rank=rank, bound_active=bound_active)
+        return dict(coefficients=coefficients, rotation=rotation, value=value, bound_active=bound_active)
 
     def _estimate(self, normalized: NormalizedProblem, result: dict, elapsed: float) -> Estimate:
         problem = normalized.problem

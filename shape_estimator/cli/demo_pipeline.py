@@ -114,6 +114,8 @@ def parse_args(argv):
     parser.add_argument('--outlier-rates', default='0,0.1,0.2,0.3,0.4,0.5,0.6,0.7')
     parser.add_argument('--solver', default='shape_sharp', choices=sorted(SOLVERS))
     parser.add_argument('--noise-bound', type=float, default=10.0, help='inlier bound in pixels (default 10)')
+    parser.add_argument('--certify-time-limit', type=float, default=0.3,
+                        help='SCS time budget per SDP solve in seconds (default 0.3); not certified in time is WARN')
     parser.add_argument('--depth', type=float, default=25.0, help='car distance in metres (default 25)')
     parser.add_argument('--noise-px', type=float, default=1.0)
     parser.add_argument('--seed', type=int, default=0)
@@ -171,7 +173,8 @@ def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsi
     parameters = {'input_type': 'point_cloud2', 'input_qos': 'reliable', 'use_camera_info': 'true',
                   'fx': intrinsics.fx, 'fy': intrinsics.fy, 'cx': intrinsics.cx, 'cy': intrinsics.cy,
                   'categories': '[car]', 'model_files': f'[{MODEL}]', 'default_category': 'car',
-                  'solver': args.solver, 'noise_bound': float(args.noise_bound), 'queue_depth': args.queue_depth}
+                  'solver': args.solver, 'noise_bound': float(args.noise_bound), 'queue_depth': args.queue_depth,
+                  'certify_time_limit_s': float(args.certify_time_limit)}
     node = NodeLauncher(parameters, log_path).start()
     loopback_environment()
     rclpy.init()
