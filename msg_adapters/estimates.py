@@ -60,6 +60,8 @@ def certificate_values(result: DetectionResult) -> dict:
         'metric': result.metric,
         'depth': float(result.depth),
     })
+    if estimate.inliers is not None:   # one '0'/'1' per keypoint, for inlier precision and recall
+        values['inlier_mask'] = ''.join('1' if inlier else '0' for inlier in estimate.inliers)
     if result.perspective is not None:
         values['perspective_refined'] = result.perspective.refined
         values['reprojection_rms_px'] = float(result.perspective.reprojection_rms_px)
