@@ -1,0 +1,164 @@
+"""Issue 8: certified estimates at camera rate. Each fast path against the slow reference,
+measured in the same run, as medians and speed-up ratios.
+
+- Shape* certified, Sec. 7.1 protocol (N = 100), K = 5, 10, 20: the default solver (Stiefel
+  relaxation, SCS workspace re-used, staged accuracy) with and without a warm start from a local
+  candidate, against the textbook cvxpy formulation of Prop. 9 with SCS (and with Clarabel at
+  K = 5 in the full run). Targets: 20 ms, 60 ms, 500 ms.
+- Shape# at 70 % outliers with its certified final estimate, K = 5, N = 100, and on the shipped
+  car model: the default (local inner solver, one certification at the end) against the
+  paper's path (Shape* at every GNC iteration). Targets: 50 ms and 100 ms.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_camera_rate.py [--quick]
+
+Writes bench/results/camera_rate.json. Wall and CPU (process) times are both reported: on a
+loaded 2-core machine CPU time is the better guide.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.bench_shape_sharp import outlier_problem  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, machine_info, median, sec71_problem, write_json  # noqa: E402
+from bench.textbook_shape_star import TextbookShapeStar  # noqa: E402
+from shape_estimator import NormalizedProblem, ShapeProblem, ShapeSharp, ShapeStar  # noqa: E402
+from shape_estimator.local import altern, refine  # noqa: E402
+from shape_estimator.models import load_model  # noqa: E402
+from shape_estimator.resources import resolve_share_path  # noqa: E402
+from shape_estimator.synth import SceneConfig, generate_scene  # noqa: E402
+
+SHAPE_STAR_TARGETS_S = {5: 0.020, 10: 0.060, 20: 0.500}
+SHAPE_SHARP_TARGETS_S = {'K=5, N=100, 70 % outliers': 0.050, 'car model': 0.100}
+CAR_SDP_TIME_LIMIT_S = 1.0   # the node's certify_time_limit_s
+
+
+def clocked(function, *args, **kwargs):
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = function(*args, **kwargs)
+    return result, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def local_guess(problem: ShapeProblem):
+    normalized = NormalizedProblem.from_problem(problem)
+    coarse = altern(normalized)
+    local = refine(normalized, coarse.coefficients, coarse.rotation)
+    return local.rotation, normalized.to_caller_coefficients(local.coefficients)
+
+
+def bench_shape_star(num_shapes: int, trials: int, clarabel: bool) -> dict:
+    rng = np.random.default_rng(800 + num_shapes)
+    basis = rng.normal(size=(num_shapes, 100, 3))
+    problems = [ShapeProblem.create(sec71_problem(num_shapes, rng, basis=basis).keypoints, basis)
+                for _ in range(trials + 1)]
+    rows = {}
+    fast = ShapeStar(basis)
+    fast.solve_problem(problems[0])                                # builds the SCS workspaces
+    records = [clocked(fast.solve_problem, p) for p in problems[1:]]
+    rows['default'] = _summarize(records)
+    warm = ShapeStar(basis)
+    warm.solve_problem(problems[0])
+
+    def with_guess(problem):
+        return warm.solve_problem(problem, initial_guess=local_guess(problem))
+    rows['default + local warm start'] = _summarize([clocked(with_guess, p) for p in problems[1:]])
+    references = [('textbook cvxpy + SCS', 'SCS', dict(eps_abs=1e-8, eps_rel=1e-8, max_iters=100000))]
+    if clarabel:
+        references.append(('textbook cvxpy + Clarabel', 'CLARABEL', {}))
+    for label, solver_name, options in references:
+        textbook = TextbookShapeStar(num_shapes, solver=solver_name, **options)
+        count = trials if solver_name == 'SCS' else 1
+        times = []
+        for problem in problems[1:1 + count]:
+            _, wall, cpu = clocked(textbook.solve, NormalizedProblem.from_problem(problem))
+            times.append((wall, cpu))
+        rows[label] = {'wall_s': median([t[0] for t in times]), 'cpu_s': median([t[1] for t in times]),
+                       'certified_rate': None, 'trials': count}
+    return rows
+
+
+def _summarize(records) -> dict:
+    return {'wall_s': median([r[1] for r in records]), 'cpu_s': median([r[2] for r in records]),
+            'certified_rate': float(np.mean([r[0].certificate.certified for r in records])),
+            'trials': len(records)}
+
+
+def car_problems(trials: int):
+    model = load_model(resolve_share_path('config/models/car.yaml'))
+    rng = np.random.default_rng(808)
+    config = SceneConfig(camera='weak', rotation='road', noise_px=1.0, outlier_rate=0.3,
+                         outlier_region='bbox')
+    scenes = [generate_scene(model, config, rng) for _ in range(trials + 1)]
+    return model.shapes, [ShapeProblem.create(s.keypoints, model.shapes, s.weights) for s in scenes]
+
+
+def bench_shape_sharp(trials: int, reference_trials: int) -> dict:
+    results = {}
+    rng = np.random.default_rng(809)
+    synthetic = [outlier_problem(5, 0.7, rng) for _ in range(trials + 1)]
+    cases = {
+        'K=5, N=100, 70 % outliers': (synthetic[0][0].basis, 0.05,
+                                      [ShapeProblem.create(z, p.basis) for p, z, _ in synthetic[1:]]),
+    }
+    car_basis, car = car_problems(trials)
+    cases['car model'] = (car_basis, 5.0, car[1:])
+    for label, (basis, noise_bound, problems) in cases.items():
+        # The exemplar car basis makes SCS slow: bound every SDP solve as the node does.
+        limits = dict(time_limit_s=CAR_SDP_TIME_LIMIT_S) if label == 'car model' else {}
+        fast = ShapeSharp(basis, noise_bound=noise_bound, **limits)
+        fast.solve_problem(problems[0])
+        rows = {'default (local inner, certified at the end)':
+                _summarize([clocked(fast.solve_problem, p) for p in problems])}
+        paper = ShapeSharp(basis, noise_bound=noise_bound, inner_solver='shape_star', **limits)
+        rows['paper (Shape* at every iteration)'] = _summarize(
+            [clocked(paper.solve_problem, p) for p in problems[:reference_trials]])
+        results[label] = rows
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--quick', action='store_true', help='fewer trials, no Clarabel, no K = 20 reference')
+    args = parser.parse_args(argv)
+    trials = 5 if args.quick else 15
+    report = {'machine': machine_info(), 'quick': args.quick, 'shape_star': {}, 'shape_sharp': {}}
+    table = []
+    for num_shapes, target in SHAPE_STAR_TARGETS_S.items():
+        rows = bench_shape_star(num_shapes, trials if num_shapes < 20 else max(3, trials // 3),
+                                clarabel=num_shapes == 5 and not args.quick)
+        reference = rows['textbook cvxpy + SCS']
+        for label, row in rows.items():
+            row['speedup_vs_textbook_scs_cpu'] = reference['cpu_s'] / row['cpu_s'] if row['cpu_s'] else None
+            row['target_s'] = target if label.startswith('default') else None
+            row['pass'] = bool(row['cpu_s'] <= target) if label.startswith('default') else None
+            table.append([f'Shape* K={num_shapes}', label, f"{row['wall_s']:.3f}", f"{row['cpu_s']:.3f}",
+                          '-' if row['certified_rate'] is None else f"{row['certified_rate']:.0%}",
+                          f"{row['speedup_vs_textbook_scs_cpu']:.1f}x",
+                          '' if row['pass'] is None else ('PASS' if row['pass'] else f'FAIL (target {target * 1000:.0f} ms)')])
+        report['shape_star'][num_shapes] = rows
+    sharp = bench_shape_sharp(trials, reference_trials=1 if args.quick else 2)
+    for label, rows in sharp.items():
+        target = SHAPE_SHARP_TARGETS_S[label]
+        reference = rows['paper (Shape* at every iteration)']
+        for name, row in rows.items():
+            row['speedup_vs_paper_cpu'] = reference['cpu_s'] / row['cpu_s']
+            row['target_s'] = target if name.startswith('default') else None
+            row['pass'] = bool(row['cpu_s'] <= target) if name.startswith('default') else None
+            table.append([f'Shape# {label}', name, f"{row['wall_s']:.3f}", f"{row['cpu_s']:.3f}",
+                          f"{row['certified_rate']:.0%}", f"{row['speedup_vs_paper_cpu']:.1f}x",
+                          '' if row['pass'] is None else ('PASS' if row['pass'] else f'FAIL (target {target * 1000:.0f} ms)')])
+    report['shape_sharp'] = sharp
+    print(format_table(['problem', 'path', 'wall s', 'CPU s', 'certified', 'speed-up', 'target (CPU)'], table))
+    path = write_json(RESULTS_DIR / ('camera_rate_quick.json' if args.quick else 'camera_rate.json'), report)
+    print(f'wrote {path}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
