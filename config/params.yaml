@@ -1,4 +1,4 @@
-# Default parameters of shape_estimator_node (see docs/node.md for the full table).
+# Default parameters of shape_estimator_node (see README.md, "The ROS 2 node", for the full table).
 #   ros2 run shape_estimator shape_estimator_node --ros-args --params-file config/params.yaml
 #   .venv/bin/shape_estimator_node --ros-args --params-file config/params.yaml -p solver:=shape_star
 # "/**" applies to the node whatever its name or namespace.

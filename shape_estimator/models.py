@@ -344,7 +344,7 @@ def model_to_yaml(model: BasisModel) -> str:
     """The YAML text of a model (what save_model writes): deterministic, floats exact."""
     names = model.keypoint_names
     lines = [f'# {model.name}: {model.num_shapes} shapes x {model.num_keypoints} keypoints, units {model.units}.',
-             '# Model file format: see docs/models.md (load with shape_estimator.models.load_model).',
+             '# Model file format: see README.md, "Basis models" (load with shape_estimator.models.load_model).',
              f'name: {json.dumps(model.name)}',
              f'units: {json.dumps(model.units)}',
              f'description: {json.dumps(model.description)}',

@@ -5,7 +5,7 @@ shape_estimator.pipeline does the estimation. The subscription callback converts
 enqueues (a bounded deque of ``queue_depth`` that keeps the newest frames and counts what it
 drops); one worker thread solves, so the executor is never blocked by a solve. Parameters
 are validated in an on-set-parameters callback that builds the new pipeline before
-accepting; the worker picks it up at its next frame. See docs/node.md.
+accepting; the worker picks it up at its next frame. See README.md, "The ROS 2 node".
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def _plain(description, default, read_only=False):
     return default, ParameterDescriptor(description=description, read_only=read_only)
 
 
-# name -> (default, descriptor). The table in docs/node.md lists the same parameters.
+# name -> (default, descriptor). The table in README.md ("The ROS 2 node") lists the same parameters.
 PARAMETERS = {
     'input_type': _plain(f'Keypoint message type: {", ".join(INPUT_TYPES)}.', 'float32_multi_array', True),
     'input_qos': _plain('Keypoint subscription reliability: best_effort (sensor data, talks to any '

@@ -1,5 +1,5 @@
 # car: 12 shapes x 26 keypoints, units m.
-# Model file format: see docs/models.md (load with shape_estimator.models.load_model).
+# Model file format: see README.md, "Basis models" (load with shape_estimator.models.load_model).
 name: "car"
 units: "m"
 description: "Exemplar vehicles (compact, hatchback, sedan, executive, estate, coupe, sports, crossover, suv, minivan, van, pickup) on 26 semantic keypoints. Metres; REP-103 model frame: x forward, y left, z up; origin at the centre of the footprint on the ground (x midway between the bumper faces). Built by scripts/build_models.py from the dimensions stated there."

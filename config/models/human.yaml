@@ -1,5 +1,5 @@
 # human: 10 shapes x 17 keypoints, units m.
-# Model file format: see docs/models.md (load with shape_estimator.models.load_model).
+# Model file format: see README.md, "Basis models" (load with shape_estimator.models.load_model).
 name: "human"
 units: "m"
 description: "Human stick figures: standing_average, standing_tall, standing_short, standing_child, walking_left_average, walking_right_average, walking_left_child, walking_right_child, sitting_average, reaching_average. 17 joints, metres; REP-103 model frame: x facing direction, y left, z up; origin on the floor below the pelvis (midpoint of the hip joints). Built by scripts/build_models.py from anthropometric proportions."

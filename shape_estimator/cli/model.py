@@ -20,7 +20,7 @@ from ..models import (ModelError, format_summary, load_model, model_from_pca_fil
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='shape-model', description='Inspect and convert basis model files '
-                                     '(.yaml/.yml or .npz; see docs/models.md).')
+                                     '(.yaml/.yml or .npz; see README.md, "Basis models").')
     commands = parser.add_subparsers(dest='command', required=True)
     info = commands.add_parser('info', help='validate a model file and print its summary')
     info.add_argument('file')

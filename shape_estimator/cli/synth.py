@@ -29,7 +29,7 @@ def _image_size(text: str) -> tuple[int, int]:
 def _parser() -> argparse.ArgumentParser:
     defaults = SceneConfig()
     parser = argparse.ArgumentParser(prog='shape-synth', description='Generate a synthetic keypoint scene with '
-                                     'ground truth from a basis model (see docs/models.md).')
+                                     'ground truth from a basis model (see README.md, "Basis models").')
     parser.add_argument('--model', required=True, help='model file (.yaml/.yml/.npz)')
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--camera', choices=CAMERAS, default=defaults.camera)
