@@ -27,7 +27,7 @@ from .camera import Intrinsics, MetricPose, image_plane_pose, metric_pose
 from .detections import Detection, Frame
 from .estimate import Estimate
 from .problem import ProblemError, minimum_visible_keypoints
-from .solvers import SOLVERS, make_solver
+from .solvers import ROBUST_SOLVERS, SDP_CERTIFIED_SOLVERS, SOLVERS, make_solver
 
 # Detector score -> weight of eq. (11), applied to the keypoints whose score exceeds the threshold.
 SCORE_TO_WEIGHT = {
@@ -38,11 +38,6 @@ SCORE_TO_WEIGHT = {
 COEFFICIENT_OUTPUTS = ('normalized', 'weak_perspective')
 # Metric poses are published in metres (REP-103); models in other units are converted.
 METRES_PER_UNIT = {'m': 1.0, 'cm': 0.01, 'mm': 0.001}
-# Which options each solver takes: noise_bound only where there is an outlier model,
-# gap_tolerance only where there is a certificate.
-ROBUST_SOLVERS = frozenset({'shape_sharp', 'robust_altern', 'bnb_l1'})
-CERTIFIABLE_SOLVERS = frozenset({'shape_star', 'shape_sharp'})
-
 
 def load_models(categories, model_files) -> dict:
     """{category: BasisModel} from parallel lists; relative paths are resolved against the package
@@ -117,7 +112,7 @@ class PipelineConfig:
         arguments = dict(alpha=self.alpha, sx=sx, sy=sy)
         if self.solver in ROBUST_SOLVERS:
             arguments['noise_bound'] = self.noise_bound
-        if self.solver in CERTIFIABLE_SOLVERS:
+        if self.solver in SDP_CERTIFIED_SOLVERS:
             arguments['gap_tolerance'] = self.gap_tolerance
             if self.certify_time_limit_s > 0:
                 arguments['time_limit_s'] = self.certify_time_limit_s

@@ -73,6 +73,11 @@ def _bnb(norm):
     return factory
 
 
+# Solvers with an outlier model take noise_bound (pixels); the SDP-based ones take
+# gap_tolerance and time_limit_s.
+ROBUST_SOLVERS = frozenset({'shape_sharp', 'robust_altern', 'bnb_l1'})
+SDP_CERTIFIED_SOLVERS = frozenset({'shape_star', 'shape_sharp'})
+
 SOLVERS = {
     'shape_star': _shape_star,
     'shape_sharp': _shape_sharp,

@@ -14,10 +14,8 @@ import argparse
 import sys
 
 from ..problem import ProblemError
-from ..solvers import SOLVERS, make_solver
+from ..solvers import ROBUST_SOLVERS, SDP_CERTIFIED_SOLVERS, SOLVERS, make_solver
 from .common import InputError, read_json, run, write_json
-
-ROBUST_SOLVERS = ('shape_sharp', 'robust_altern', 'bnb_l1')
 
 
 def parse_args(argv):
@@ -46,7 +44,7 @@ def solver_options(args, data) -> dict:
                 raise ProblemError('noise_bound', '--noise-bound PX is required for shape_sharp')
         else:
             options['noise_bound'] = args.noise_bound
-    if args.gap_tolerance is not None and args.solver in ('shape_star', 'shape_sharp'):
+    if args.gap_tolerance is not None and args.solver in SDP_CERTIFIED_SOLVERS:
         options['gap_tolerance'] = args.gap_tolerance
     return options
 
