@@ -242,10 +242,12 @@ def _model_from_mapping(mapping, source: str) -> BasisModel:
     for key in REQUIRED_KEYS:
         if key not in mapping:
             raise ModelError(source, key, 'missing required key')
+    def optional(key, default):   # an absent key and YAML's null both mean "not given"
+        value = mapping.get(key)
+        return default if value is None else value
+
     fields = _validated_fields(mapping['name'], mapping['units'], mapping['keypoints'], mapping['shapes'],
-                               mapping.get('edges', ()) if mapping.get('edges') is not None else (),
-                               mapping.get('description', '') if mapping.get('description') is not None else '',
-                               mapping.get('shape_names', ()) if mapping.get('shape_names') is not None else (),
+                               optional('edges', ()), optional('description', ''), optional('shape_names', ()),
                                source)
     return BasisModel(**fields)
 
