@@ -17,8 +17,7 @@ import numpy as np
 from .certificate import Certificate
 from .estimate import Estimate
 from .local import altern, refine
-from .problem import (NormalizedProblem, ProblemError, ShapeProblem, minimum_visible_keypoints,
-                      validate_basis, validate_parameters)
+from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .shape_star import ShapeStar
 from .solvers import estimate_from_normalized
 
@@ -141,9 +140,11 @@ class ShapeSharp:
 
     def _collapsed(self, problem: ShapeProblem, weights) -> bool:
         """GNC's typical failure at high outlier rates: it keeps a near-minimal subset that the
-        K-shape model fits exactly. Fewer than twice the minimal number of keypoints is suspect."""
+        K-shape model fits (almost) exactly. Suspect when the kept keypoints' 2 n equations exceed
+        the K + 5 unknowns by less than max(4, (K + 5) / 2)."""
         kept = np.count_nonzero((weights > self.inlier_threshold) & (problem.weights > 0))
-        return kept < 2 * minimum_visible_keypoints(problem.num_shapes)
+        unknowns = problem.num_shapes + 5
+        return 2 * kept < unknowns + max(4, unknowns // 2)
 
     def solve_problem(self, problem: ShapeProblem) -> Estimate:
         start = time.perf_counter()
@@ -165,8 +166,8 @@ class ShapeSharp:
         inliers = (weights > self.inlier_threshold) & (problem.weights > 0)
         if self._collapsed(problem, weights):
             return self._uncertified(problem, weights, inliers, iterations, state, start,
-                                     f'GNC kept {np.count_nonzero(inliers)} inliers, fewer than twice the '
-                                     'minimal set: an exact fit of a few keypoints, not trusted')
+                                     f'GNC kept {np.count_nonzero(inliers)} inliers, barely more than the '
+                                     'unknowns: a near-exact fit of a few keypoints, not trusted')
         final_weights = np.where(inliers, 1.0, 0.0)
         return self._final_estimate(problem, final_weights, inliers, weights, iterations, state, start)
 

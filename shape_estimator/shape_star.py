@@ -146,7 +146,8 @@ class ShapeStar:
             candidate = self._round_and_bound(normalized, q, solution)
             best = candidate if best is None else _combine(best, candidate)
             gap = relative_gap(best['value'], best['lower'], reference)
-            if gap <= self.gap_tolerance or best['bound_active']:
+            out_of_budget = 'reached' in candidate['status']   # SCS hit max_iters or its time limit
+            if gap <= self.gap_tolerance or best['bound_active'] or out_of_budget:
                 break
             warm = (solution['x'], solution['y'], solution['s'])
         best['q'] = q
