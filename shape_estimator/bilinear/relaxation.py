@@ -1,0 +1,580 @@
+"""Convex relaxations of the bilinear program over a box (Chandraker & Kriegman 2008, Sec. 4).
+
+For a camera box Q_a (6 entries a_q, q = 3 r + k) and a coefficient box Q_alpha, every product
+a_q alpha_i is replaced by a variable gamma_qi held between its McCormick envelopes
+conv(a_q alpha_i) <= gamma_qi <= conc(a_q alpha_i) (eqs. (5)-(6)). The residual of entry
+l = 2 j + r is then linear: u_l - sum_{k,i} X_ijk gamma_(3r+k)i - t_r.
+
+- L1: the linear program (7) with each |residual| split into two nonnegative parts,
+  r = e+ - e-, minimizing sum omega (e+ + e-). This is eq. (7) in the standard form of a
+  simplex solver; eq. (8)'s mu-substitution serves interior-point solvers and gives the
+  same value. Solved with HiGHS (dual simplex, warm-started from the parent's basis).
+- L2: the relaxation (10), minimizing the squared norm sum omega r^2 (same minimizer as the
+  SOCP's norm) as a QP with Clarabel; the exact offset is zero because image and exemplars
+  are centred with the same weights.
+
+Two valid constraints strengthen the envelopes at no cost: sum_i gamma_qi = a_q (the product
+of a_q with sum(alpha) = 1, an RLT constraint), and, in orthographic mode, McCormick
+envelopes of a_1k a_2k and secant/tangent envelopes of a_q^2 with sum_k a_1k a_2k = 0 and
+|a_1|^2 = |a_2|^2 (Sec. 4.3: orthogonality is bilinear; the equal-norm condition is relaxed
+the same way). With sum(alpha) = 1, the RLT rows and alpha in [0, 1] the envelopes describe
+the convex hull of {(a, alpha, a alpha^T)}, so no convex relaxation in these variables is
+tighter; what tightens it further is shrinking the boxes (:meth:`McCormickRelaxation.tighten`).
+
+Every bound returned is *safe*: it is recomputed from the solver's dual vector by weak duality
+over the finite variable boxes (Neumaier & Shcherbina 2004), so it is a valid lower bound
+whatever the solver's accuracy. Residuals are capped by the incumbent value U (a point with a
+residual above the cap has objective > U and cannot improve on the incumbent), which makes
+every variable bounded; the bound is then valid for the points of the box with objective <= U,
+which is all the search needs.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .model import BilinearProblem
+
+INF = np.inf
+_HIGHS_LOCK = threading.Lock()
+_HIGHS_READY = False
+
+
+def _new_highs():
+    """A silent HiGHS instance. highspy prints its banner on the first construction in a
+    process; it goes to the C-level stdout, so that fd is redirected once, here."""
+    global _HIGHS_READY
+    import highspy
+    with _HIGHS_LOCK:
+        if not _HIGHS_READY:
+            saved = os.dup(1)
+            try:
+                with open(os.devnull, 'wb') as devnull:
+                    os.dup2(devnull.fileno(), 1)
+                    highs = highspy.Highs()
+            finally:
+                os.dup2(saved, 1)
+                os.close(saved)
+            _HIGHS_READY = True
+        else:
+            highs = highspy.Highs()
+    highs.setOptionValue('output_flag', False)
+    highs.setOptionValue('presolve', 'off')      # presolve would discard the warm-start basis
+    return highs
+
+
+@dataclass
+class Box:
+    """Camera entries a_q in [camera_lo, camera_hi] (normalized units), alpha_i in [alpha_lo, alpha_hi]."""
+
+    camera_lo: np.ndarray
+    camera_hi: np.ndarray
+    alpha_lo: np.ndarray
+    alpha_hi: np.ndarray
+
+    def copy(self) -> 'Box':
+        return Box(self.camera_lo.copy(), self.camera_hi.copy(), self.alpha_lo.copy(), self.alpha_hi.copy())
+
+    @property
+    def camera_centre(self) -> np.ndarray:
+        return 0.5 * (self.camera_lo + self.camera_hi)
+
+    @property
+    def camera_width(self) -> np.ndarray:
+        return self.camera_hi - self.camera_lo
+
+    def split(self, index: int) -> tuple['Box', 'Box']:
+        """Bisect camera entry ``index`` (Sec. 5: the longest camera edge)."""
+        middle = 0.5 * (self.camera_lo[index] + self.camera_hi[index])
+        low, high = self.copy(), self.copy()
+        low.camera_hi[index] = middle
+        high.camera_lo[index] = middle
+        return low, high
+
+    def is_empty(self) -> bool:
+        return bool(np.any(self.camera_lo > self.camera_hi) or np.any(self.alpha_lo > self.alpha_hi)
+                    or self.alpha_lo.sum() > 1.0 or self.alpha_hi.sum() < 1.0)
+
+
+def orthographic_possible(box: Box) -> bool:
+    """Can the box hold orthogonal camera rows of equal norm (end of Sec. 4.3)?
+
+    Interval test: the ranges of a_1 . a_2 and of |a_1|^2 - |a_2|^2 over the box (both are sums
+    of terms in disjoint entries, so their ranges are exact) must contain 0.
+    """
+    lo, hi = box.camera_lo, box.camera_hi
+    products = np.stack([lo[:3] * lo[3:], lo[:3] * hi[3:], hi[:3] * lo[3:], hi[:3] * hi[3:]])
+    dot_lo, dot_hi = products.min(axis=0).sum(), products.max(axis=0).sum()
+    square_lo = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(lo ** 2, hi ** 2))
+    square_hi = np.maximum(lo ** 2, hi ** 2)
+    diff_lo = square_lo[:3].sum() - square_hi[3:].sum()
+    diff_hi = square_hi[:3].sum() - square_lo[3:].sum()
+    return bool(dot_lo <= 0.0 <= dot_hi and diff_lo <= 0.0 <= diff_hi)
+
+
+@dataclass
+class RelaxationResult:
+    bound: float              # safe lower bound (normalized units); inf when the box holds nothing <= cutoff
+    camera: np.ndarray | None  # the relaxation's camera (6,) and coefficients, for the upper bound
+    alpha: np.ndarray | None
+    status: str
+    basis: object = None       # HiGHS basis (L1) for warm starts
+
+
+class McCormickRelaxation:
+    """The LP (L1) or QP (L2) relaxation of one problem, built once; per box only the
+    envelope coefficients and bounds change (``set_box``)."""
+
+    def __init__(self, problem: BilinearProblem, orthographic: bool = False):
+        self.problem = problem
+        self.norm = problem.norm
+        self.orthographic = bool(orthographic)
+        m, n = problem.num_exemplars, problem.num_points
+        self.m, self.n = m, n
+        omega = problem.weights.reshape(-1)
+        self.omega = omega
+        # ---- variable layout
+        index = 0
+        self.i_camera = index; index += 6
+        self.i_alpha = index; index += m
+        self.i_gamma = index; index += 6 * m              # gamma index q * m + i
+        self.i_offset = index
+        if self.norm == 'l1':
+            index += 2
+        self.i_dot = index                                   # orthographic: a_1k a_2k (3), a_q^2 (6)
+        if self.orthographic:
+            index += 9
+        self.i_residual = index
+        index += 4 * n if self.norm == 'l1' else 2 * n
+        self.num_vars = index
+        # ---- rows: residual (2n) | McCormick (24 m) | RLT (6) | simplex (1) | orthographic | cutoff (L1)
+        rows, cols, vals = [], [], []
+        entries = np.arange(2 * n)
+        point, row = entries // 2, entries % 2
+        # residual rows: sum_{k,i} X_ijk gamma_(3r+k)i + t_r + e+ - e- (L1) / + r (L2) = u_l
+        e_, k_, i_ = np.meshgrid(entries, np.arange(3), np.arange(m), indexing='ij')
+        rows.append(e_.ravel())
+        cols.append((self.i_gamma + (3 * row[:, None, None] + k_) * m + i_).ravel())
+        vals.append(problem.exemplars[i_, point[:, None, None], k_].ravel())
+        if self.norm == 'l1':
+            rows += [entries, entries, entries]
+            cols += [self.i_offset + row, self.i_residual + entries, self.i_residual + 2 * n + entries]
+            vals += [np.ones(2 * n), np.ones(2 * n), -np.ones(2 * n)]
+        else:
+            rows.append(entries)
+            cols.append(self.i_residual + entries)
+            vals.append(np.ones(2 * n))
+        start = 2 * n
+        # McCormick rows: row start + (q m + i) 4 + kind, entries gamma (1), alpha_i, a_q (box-dependent)
+        q_, i_, kind_ = np.meshgrid(np.arange(6), np.arange(m), np.arange(4), indexing='ij')
+        self.mccormick_rows = start + ((q_ * m + i_) * 4 + kind_).ravel()
+        rows += [self.mccormick_rows] * 3
+        cols += [(self.i_gamma + q_ * m + i_).ravel(), (self.i_alpha + i_).ravel(), (self.i_camera + q_).ravel()]
+        vals += [np.ones(self.mccormick_rows.size), np.full(self.mccormick_rows.size, np.nan),
+                 np.full(self.mccormick_rows.size, np.nan)]
+        self._alpha_cols = (self.i_alpha + i_).ravel()
+        self._camera_cols = (self.i_camera + q_).ravel()
+        start += 24 * m
+        # RLT: sum_i gamma_qi - a_q = 0
+        self.rlt_rows = start + np.arange(6)
+        q_, i_ = np.meshgrid(np.arange(6), np.arange(m), indexing='ij')
+        rows += [(start + q_).ravel(), self.rlt_rows]
+        cols += [(self.i_gamma + q_ * m + i_).ravel(), self.i_camera + np.arange(6)]
+        vals += [np.ones(6 * m), -np.ones(6)]
+        start += 6
+        self.simplex_row = start
+        rows.append(np.full(m, start)); cols.append(self.i_alpha + np.arange(m)); vals.append(np.ones(m))
+        start += 1
+        if self.orthographic:
+            start = self._orthographic_rows(start, rows, cols, vals)
+        self.cutoff_row = None
+        if self.norm == 'l1':
+            self.cutoff_row = start
+            rows.append(np.full(4 * n, start))
+            cols.append(self.i_residual + np.arange(4 * n))
+            vals.append(np.concatenate([omega, omega]))
+            start += 1
+        self.num_rows = start
+        rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        matrix = sp.csc_matrix((np.arange(1, len(vals) + 1, dtype=float), (rows, cols)),
+                               shape=(self.num_rows, self.num_vars))
+        matrix.sort_indices()
+        # where each COO entry landed in the CSC data (entries are unique)
+        self._slot = np.empty(len(vals), dtype=np.int64)
+        self._slot[matrix.data.astype(np.int64) - 1] = np.arange(len(vals))
+        matrix.data = vals[matrix.data.astype(np.int64) - 1]
+        self.matrix = matrix
+        self._coo_rows = rows
+        self._coo_cols = cols
+        self._dynamic = {}   # name -> positions in matrix.data
+        self._locate_dynamic()
+        gamma_cols = slice(self.i_gamma, self.i_gamma + 6 * m)
+        self._abs_design = abs(matrix[:2 * n, gamma_cols]).tocsr()     # |X| rows of the residuals
+        # ---- bounds and cost
+        self.row_lo = np.zeros(self.num_rows)
+        self.row_hi = np.zeros(self.num_rows)
+        self.row_lo[:2 * n] = self.row_hi[:2 * n] = problem.image.reshape(-1)
+        self.row_lo[self.simplex_row] = self.row_hi[self.simplex_row] = 1.0
+        self.col_lo = np.full(self.num_vars, -INF)
+        self.col_hi = np.full(self.num_vars, INF)
+        self.cost = np.zeros(self.num_vars)
+        self.quadratic = np.zeros(self.num_vars)      # diagonal of P (objective 0.5 x'Px + c'x)
+        if self.norm == 'l1':
+            self.cost[self.i_residual:] = np.concatenate([omega, omega])
+        else:
+            self.quadratic[self.i_residual:] = 2.0 * omega
+        self._highs = None
+        self._basis = None
+        self.solves = 0
+
+    # ------------------------------------------------------------------ construction helpers
+    def _orthographic_rows(self, start, rows, cols, vals):
+        """Envelopes of p_k = a_1k a_2k (4 rows each) and s_q = a_q^2 (3 tangents and a secant
+        each), then sum_k p_k = 0 and sum_k s_k - s_(3+k) = 0."""
+        self.dot_rows = start + np.arange(12)
+        for k in range(3):
+            for kind in range(4):
+                r = start + 4 * k + kind
+                rows += [np.array([r] * 3)]
+                cols += [np.array([self.i_dot + k, self.i_camera + k, self.i_camera + 3 + k])]
+                vals += [np.array([1.0, np.nan, np.nan])]
+        start += 12
+        self.square_rows = start + np.arange(24)
+        for q in range(6):
+            for kind in range(4):
+                r = start + 4 * q + kind
+                rows += [np.array([r, r])]
+                cols += [np.array([self.i_dot + 3 + q, self.i_camera + q])]
+                vals += [np.array([1.0, np.nan])]
+        start += 24
+        rows += [np.full(3, start), np.full(6, start + 1)]
+        cols += [self.i_dot + np.arange(3), self.i_dot + 3 + np.arange(6)]
+        vals += [np.ones(3), np.r_[np.ones(3), -np.ones(3)]]
+        return start + 2
+
+    def _positions(self, rows, cols):
+        """Positions in matrix.data of the entries (rows[t], cols[t])."""
+        lookup = {(int(r), int(c)): slot for slot, (r, c) in enumerate(zip(self._coo_rows, self._coo_cols))}
+        return np.array([self._slot[lookup[(int(r), int(c))]] for r, c in zip(rows, cols)], dtype=np.int64)
+
+    def _locate_dynamic(self):
+        self._dynamic['mc_alpha'] = self._positions(self.mccormick_rows, self._alpha_cols)
+        self._dynamic['mc_camera'] = self._positions(self.mccormick_rows, self._camera_cols)
+        if self.orthographic:
+            dot_rows = np.repeat(self.dot_rows, 1)
+            k = np.repeat(np.arange(3), 4)
+            self._dynamic['dot_x'] = self._positions(dot_rows, self.i_camera + k)
+            self._dynamic['dot_y'] = self._positions(dot_rows, self.i_camera + 3 + k)
+            q = np.repeat(np.arange(6), 4)
+            self._dynamic['square_a'] = self._positions(self.square_rows, self.i_camera + q)
+
+    # ------------------------------------------------------------------ per box
+    def set_box(self, box: Box, cutoff: float):
+        """Write the envelopes of ``box`` and the residual caps implied by objective <= cutoff."""
+        m, n = self.m, self.n
+        lo, hi = box.camera_lo[:, None], box.camera_hi[:, None]            # (6, 1)
+        alo, ahi = box.alpha_lo[None, :], box.alpha_hi[None, :]             # (1, m)
+        ones = np.ones((6, m))
+        # kinds (a)-(d): gamma - ca alpha - cm a  >= / <=  -const  (eqs. (5)-(6))
+        alpha_coef = np.stack([lo * ones, hi * ones, hi * ones, lo * ones], axis=-1)
+        camera_coef = np.stack([alo * ones, ahi * ones, alo * ones, ahi * ones], axis=-1)
+        const = np.stack([lo * alo, hi * ahi, hi * alo, lo * ahi], axis=-1)
+        data = self.matrix.data
+        data[self._dynamic['mc_alpha']] = -alpha_coef.ravel()
+        data[self._dynamic['mc_camera']] = -camera_coef.ravel()
+        lower_kind = np.array([True, True, False, False])
+        self.row_lo[self.mccormick_rows] = np.where(lower_kind, -const, -INF).ravel()
+        self.row_hi[self.mccormick_rows] = np.where(lower_kind, INF, -const).ravel()
+        cam = slice(self.i_camera, self.i_camera + 6)
+        self.col_lo[cam], self.col_hi[cam] = box.camera_lo, box.camera_hi
+        alp = slice(self.i_alpha, self.i_alpha + m)
+        self.col_lo[alp], self.col_hi[alp] = box.alpha_lo, box.alpha_hi
+        corners = np.stack([lo * alo, lo * ahi, hi * alo, hi * ahi])
+        gam = slice(self.i_gamma, self.i_gamma + 6 * m)
+        gamma_lo, gamma_hi = corners.min(axis=0).ravel(), corners.max(axis=0).ravel()
+        self.col_lo[gam], self.col_hi[gam] = gamma_lo, gamma_hi
+        if self.orthographic:
+            self._set_orthographic(box)
+        omega = self.omega
+        fitted = self._abs_design @ np.maximum(np.abs(gamma_lo), np.abs(gamma_hi))
+        u = self.problem.image.reshape(-1)
+        if self.norm == 'l1':
+            cap = cutoff / omega
+            res = slice(self.i_residual, self.i_residual + 4 * n)
+            self.col_lo[res], self.col_hi[res] = 0.0, np.concatenate([cap, cap])
+            rows = np.arange(2 * n) % 2
+            reach = np.abs(u) + fitted + cap
+            for r in range(2):
+                bound = float(reach[rows == r].min())
+                self.col_lo[self.i_offset + r], self.col_hi[self.i_offset + r] = -bound, bound
+            self.row_lo[self.cutoff_row], self.row_hi[self.cutoff_row] = -INF, cutoff
+        else:
+            cap = np.sqrt(cutoff / omega)
+            res = slice(self.i_residual, self.i_residual + 2 * n)
+            self.col_lo[res], self.col_hi[res] = -cap, cap
+
+    def _set_orthographic(self, box: Box):
+        lo, hi = box.camera_lo, box.camera_hi
+        data = self.matrix.data
+        x_lo, x_hi, y_lo, y_hi = lo[:3], hi[:3], lo[3:], hi[3:]
+        # p - cx x - cy y >= / <= const for the four McCormick inequalities of x y
+        cx = np.stack([y_lo, y_hi, y_lo, y_hi], axis=1)          # (3, 4)
+        cy = np.stack([x_lo, x_hi, x_hi, x_lo], axis=1)
+        const = np.stack([-x_lo * y_lo, -x_hi * y_hi, -x_hi * y_lo, -x_lo * y_hi], axis=1)
+        data[self._dynamic['dot_x']] = -cx.ravel()
+        data[self._dynamic['dot_y']] = -cy.ravel()
+        lower_kind = np.array([True, True, False, False])
+        self.row_lo[self.dot_rows] = np.where(lower_kind, const, -INF).ravel()
+        self.row_hi[self.dot_rows] = np.where(lower_kind, INF, const).ravel()
+        # s - 2 c a >= -c^2 at c = lo, hi, mid; s - (lo + hi) a <= -lo hi
+        mid = 0.5 * (lo + hi)
+        coef = np.stack([2 * lo, 2 * hi, 2 * mid, lo + hi], axis=1)
+        data[self._dynamic['square_a']] = -coef.ravel()
+        bound = np.stack([-lo ** 2, -hi ** 2, -mid ** 2, -lo * hi], axis=1)
+        lower_kind = np.array([True, True, True, False])
+        self.row_lo[self.square_rows] = np.where(lower_kind, bound, -INF).ravel()
+        self.row_hi[self.square_rows] = np.where(lower_kind, INF, bound).ravel()
+        products = np.stack([x_lo * y_lo, x_lo * y_hi, x_hi * y_lo, x_hi * y_hi])
+        dot = slice(self.i_dot, self.i_dot + 3)
+        self.col_lo[dot], self.col_hi[dot] = products.min(axis=0), products.max(axis=0)
+        square_lo = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(lo ** 2, hi ** 2))
+        sq = slice(self.i_dot + 3, self.i_dot + 9)
+        self.col_lo[sq], self.col_hi[sq] = square_lo, np.maximum(lo ** 2, hi ** 2)
+
+    # ------------------------------------------------------------------ safe bounds
+    def safe_bound(self, cost, row_dual, ball: float | None = None) -> float:
+        """Weak duality: for x in the column box with row_lo <= A x <= row_hi,
+        0.5 x'Px + c'x >= sum_k min(pi_k lo_k, pi_k hi_k) + sum_v min_{x_v in box} (0.5 P_v x_v^2 + d_v x_v),
+        d = c - A' pi. With ``ball`` (L2 tightening) the residual block is bounded instead by
+        sum omega r^2 <= ball: min d_r . r = -sqrt(ball) |d_r / sqrt(omega)|."""
+        pi = np.array(row_dual, dtype=float)
+        pi[(pi > 0) & ~np.isfinite(self.row_lo)] = 0.0
+        pi[(pi < 0) & ~np.isfinite(self.row_hi)] = 0.0
+        row_term = float(np.sum(np.where(pi > 0, pi * np.where(np.isfinite(self.row_lo), self.row_lo, 0.0),
+                                         pi * np.where(np.isfinite(self.row_hi), self.row_hi, 0.0))))
+        reduced = cost - self.matrix.T @ pi
+        lo, hi, p = self.col_lo, self.col_hi, self.quadratic
+        if ball is not None:
+            res = slice(self.i_residual, self.num_vars)
+            ball_term = -np.sqrt(ball) * float(np.linalg.norm(reduced[res] / np.sqrt(self.omega)))
+            reduced = reduced.copy()
+            keep = np.ones(self.num_vars, dtype=bool)
+            keep[res] = False
+        else:
+            ball_term = 0.0
+            keep = np.ones(self.num_vars, dtype=bool)
+        lo, hi, p, d = lo[keep], hi[keep], p[keep], reduced[keep]
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            return -INF
+        # minimize 0.5 p x^2 + d x over [lo, hi]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            stationary = np.where(p > 0, -d / p, 0.0)
+        x = np.where(p > 0, np.clip(stationary, lo, hi), np.where(d > 0, lo, hi))
+        column_term = float(np.sum(0.5 * p * x ** 2 + d * x))
+        return row_term + column_term + ball_term
+
+    # ------------------------------------------------------------------ solvers
+    def lower_bound(self, box: Box, cutoff: float, basis=None) -> RelaxationResult:
+        """The relaxation's safe lower bound over ``box`` (for points with objective <= cutoff).
+        L1: ``basis`` (a HiGHS basis of a related box, e.g. the parent's) warm-starts the simplex;
+        the result's ``basis`` warm-starts the children."""
+        self.set_box(box, cutoff)
+        if self.norm == 'l1':
+            return self._solve_lp(self.cost, basis)
+        return self._solve_qp()
+
+    def _lp(self, cost):
+        import highspy
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = self.num_vars, self.num_rows
+        lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, self.col_lo, self.col_hi
+        lp.row_lower_, lp.row_upper_ = self.row_lo, self.row_hi
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = self.matrix.indptr
+        lp.a_matrix_.index_ = self.matrix.indices
+        lp.a_matrix_.value_ = self.matrix.data
+        return lp
+
+    def _highs_instance(self):
+        if self._highs is None:
+            self._highs = _new_highs()
+        return self._highs
+
+    def _run_highs(self):
+        """Run HiGHS; on a non-optimal, non-infeasible exit retry once from scratch.
+        Returns 'optimal', 'infeasible' or HiGHS's status text."""
+        import highspy
+        highs = self._highs_instance()
+        for attempt in range(2):
+            highs.run()
+            self.solves += 1
+            status = highs.getModelStatus()
+            if status == highspy.HighsModelStatus.kOptimal:
+                return 'optimal'
+            if status == highspy.HighsModelStatus.kInfeasible:
+                return 'infeasible'
+            highs.clearSolver()
+        return highs.modelStatusToString(status)
+
+    def _solve_lp(self, cost, basis=None) -> RelaxationResult:
+        highs = self._highs_instance()
+        highs.passModel(self._lp(cost))
+        if basis is not None:
+            highs.setBasis(basis)
+        status = self._run_highs()
+        if status == 'infeasible':
+            return RelaxationResult(INF, None, None, status)
+        if status != 'optimal':
+            return RelaxationResult(-INF, None, None, status)
+        solution = highs.getSolution()
+        x = np.asarray(solution.col_value)
+        bound = self.safe_bound(cost, np.asarray(solution.row_dual))
+        return RelaxationResult(bound, x[:6].copy(), x[self.i_alpha:self.i_alpha + self.m].copy(), status,
+                                highs.getBasis())
+
+    def _clarabel_data(self, cost, ball: float | None):
+        """Rows as Clarabel cones: equalities (zero cone), then <= rows, >= rows (negated) and the
+        finite column bounds (nonnegative cone), then the cutoff ball (second-order cone)."""
+        import clarabel
+        A = self.matrix.tocsr()
+        equal = self.row_lo == self.row_hi
+        upper = ~equal & np.isfinite(self.row_hi)
+        lower = ~equal & np.isfinite(self.row_lo)
+        finite_hi = np.isfinite(self.col_hi)
+        finite_lo = np.isfinite(self.col_lo)
+        identity = sp.identity(self.num_vars, format='csr')
+        blocks = [A[equal], A[upper], -A[lower], identity[finite_hi], -identity[finite_lo]]
+        rhs = [self.row_hi[equal], self.row_hi[upper], -self.row_lo[lower],
+               self.col_hi[finite_hi], -self.col_lo[finite_lo]]
+        cones = [clarabel.ZeroConeT(int(equal.sum())),
+                 clarabel.NonnegativeConeT(int(upper.sum() + lower.sum() + finite_hi.sum() + finite_lo.sum()))]
+        if ball is not None:
+            res = np.arange(self.i_residual, self.num_vars)
+            soc = sp.csr_matrix((-np.sqrt(self.omega), (np.arange(1, len(res) + 1), res)),
+                                shape=(len(res) + 1, self.num_vars))
+            blocks.append(soc)
+            rhs.append(np.r_[np.sqrt(ball), np.zeros(len(res))])
+            cones.append(clarabel.SecondOrderConeT(len(res) + 1))
+        self._row_groups = (equal, upper, lower)
+        return sp.vstack(blocks).tocsc(), np.concatenate(rhs), cones
+
+    def _generic_duals(self, z) -> np.ndarray:
+        """Clarabel's z (A x + s = b, KKT P x + q + A'z = 0) as row duals pi of row_lo <= A x <= row_hi."""
+        equal, upper, lower = self._row_groups
+        pi = np.zeros(self.num_rows)
+        ne, nu, nl = int(equal.sum()), int(upper.sum()), int(lower.sum())
+        pi[equal] = -z[:ne]
+        pi[upper] = -z[ne:ne + nu]
+        pi[lower] = z[ne + nu:ne + nu + nl]
+        return pi
+
+    def _solve_clarabel(self, cost, quadratic: bool, ball: float | None):
+        import clarabel
+        A, b, cones = self._clarabel_data(cost, ball)
+        P = sp.diags(self.quadratic if quadratic else np.zeros(self.num_vars)).tocsc()
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
+        settings.tol_feas = 1e-10
+        settings.max_iter = 200
+        solution = clarabel.DefaultSolver(sp.triu(P).tocsc(), cost, A, b, cones, settings).solve()
+        self.solves += 1
+        return solution
+
+    def _solve_qp(self) -> RelaxationResult:
+        solution = self._solve_clarabel(self.cost, True, None)
+        status = str(solution.status)
+        if 'Infeasible' in status and 'Almost' not in status:
+            return RelaxationResult(INF, None, None, 'infeasible')
+        x, z = np.asarray(solution.x), np.asarray(solution.z)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
+            return RelaxationResult(-INF, None, None, status)
+        bound = self.safe_bound(self.cost, self._generic_duals(z))
+        return RelaxationResult(bound, x[:6].copy(), np.clip(x[self.i_alpha:self.i_alpha + self.m], 0, None),
+                                'optimal' if status == 'Solved' else status)
+
+    # ------------------------------------------------------------------ box tightening
+    def tighten(self, box: Box, cutoff: float, variables, basis=None, deadline: float = INF) -> Box | None:
+        """Optimality-based bound tightening of the boxes Q_a and Q_alpha of eq. (3): for each
+        camera entry q < 6 and coefficient 6 + i in ``variables``, minimize and maximize it over
+        the relaxation of ``box`` restricted to objective <= cutoff. Each new bound is the safe
+        bound of its LP (L1) or SOCP (L2), so no point of the box with objective <= cutoff is
+        lost. All extremes are taken over the same relaxation (one round; the L1 LPs differ only
+        in their cost, so each warm-starts from the previous one). Stops early (keeping what it
+        has, which is still valid) at ``deadline`` (time.perf_counter()). Returns the tightened
+        box, or None when the relaxation proves that no such point exists."""
+        self.set_box(box, cutoff)
+        tightened = box.copy()
+        if self.norm == 'l1':
+            highs = self._highs_instance()
+            highs.passModel(self._lp(np.zeros(self.num_vars)))
+            if basis is not None:
+                highs.setBasis(basis)
+        all_columns = np.arange(self.num_vars, dtype=np.int32)
+        columns = np.array([self.i_camera + v if v < 6 else self.i_alpha + v - 6 for v in variables], dtype=int)
+        lows = np.array([box.camera_lo[v] if v < 6 else box.alpha_lo[v - 6] for v in variables])
+        highs_ = np.array([box.camera_hi[v] if v < 6 else box.alpha_hi[v - 6] for v in variables])
+        # filtering (Gleixner et al. 2017): every solution met here is feasible for all these
+        # LPs; once one has x_v at a bound, that bound cannot be tightened and its LP is skipped
+        seen_lo, seen_hi = np.full(len(columns), INF), np.full(len(columns), -INF)
+        slack = 1e-9 * np.maximum(highs_ - lows, 1e-300)
+        for position, (variable, column) in enumerate(zip(variables, columns)):
+            for sign in (1.0, -1.0):
+                if time.perf_counter() > deadline:
+                    break
+                if (sign > 0 and seen_lo[position] <= lows[position] + slack[position]) or \
+                        (sign < 0 and seen_hi[position] >= highs_[position] - slack[position]):
+                    continue
+                cost = np.zeros(self.num_vars)
+                cost[column] = sign
+                if self.norm == 'l1':
+                    highs.changeColsCost(self.num_vars, all_columns, cost)
+                    status = self._run_highs()
+                    if status == 'infeasible':
+                        return None
+                    if status != 'optimal':
+                        continue
+                    solution = highs.getSolution()
+                    value = self.safe_bound(cost, np.asarray(solution.row_dual))
+                    point = np.asarray(solution.col_value)[columns]
+                else:
+                    value, point = self._socp_extreme(cost, cutoff, columns)
+                    if value == INF:
+                        return None
+                if point is not None:
+                    seen_lo, seen_hi = np.minimum(seen_lo, point), np.maximum(seen_hi, point)
+                if not np.isfinite(value):
+                    continue
+                # value is a safe lower bound of sign * x over the relaxation
+                if variable < 6:
+                    if sign > 0:
+                        tightened.camera_lo[variable] = max(tightened.camera_lo[variable], value)
+                    else:
+                        tightened.camera_hi[variable] = min(tightened.camera_hi[variable], -value)
+                else:
+                    i = variable - 6
+                    if sign > 0:
+                        tightened.alpha_lo[i] = max(tightened.alpha_lo[i], value)
+                    else:
+                        tightened.alpha_hi[i] = min(tightened.alpha_hi[i], -value)
+        if tightened.is_empty():
+            return None
+        return tightened
+
+    def _socp_extreme(self, cost, cutoff, columns):
+        """Safe lower bound of cost . x over the L2 relaxation with sum omega r^2 <= cutoff, and
+        the solution's values in ``columns`` (None if unusable)."""
+        solution = self._solve_clarabel(cost, False, cutoff)
+        status = str(solution.status)
+        if 'Infeasible' in status and 'Almost' not in status:
+            return INF, None
+        z, x = np.asarray(solution.z), np.asarray(solution.x)
+        if not np.all(np.isfinite(z)):
+            return -INF, None
+        point = x[columns] if status == 'Solved' and np.all(np.isfinite(x)) else None
+        return self.safe_bound(cost, self._generic_duals(z), ball=cutoff), point

@@ -1,0 +1,229 @@
+"""Branch and bound over the camera entries only (Chandraker & Kriegman 2008, Sec. 5).
+
+Best-first: the open box with the lowest lower bound is taken and its longest camera edge is
+bisected (the coefficients alpha are never branched on; Proposition 1). For every box the
+lower bound is the safe value of the LP (L1) / QP (L2) relaxation of Sec. 4
+(:class:`~shape_estimator.bilinear.relaxation.McCormickRelaxation`); before it, the box's
+camera and coefficient ranges (Q_a and Q_alpha of eq. (3)) are shrunk by optimality-based bound
+tightening against the incumbent (valid: only points worse than the incumbent are removed).
+Without that tightening the McCormick bound closes the gap only linearly in the box width, too
+slowly for six camera entries; with it the coefficient range shrinks with the camera box and
+the envelopes become tight to second order. The upper bound is the relaxation's camera
+(projected to s R_12 in orthographic mode) with its best coefficients, refined locally when
+it comes close to the incumbent (Sec. 4.3).
+
+The search stops when the relative gap (U - L) / max(U, floor) <= epsilon, with the floor of
+shape_estimator.certificate.relative_gap, or at the node or time limit.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..certificate import relative_gap
+from .local import LocalPoint, fit_alpha, improve, orthographic_camera
+from .model import BilinearProblem
+from .relaxation import Box, McCormickRelaxation, orthographic_possible
+
+
+@dataclass
+class SearchSettings:
+    epsilon: float = 1e-3
+    max_nodes: int = 20000
+    time_limit_s: float = 10.0
+    orthographic: bool = True
+    local_refine: bool = True
+    tighten: bool = True            # bound tightening of the boxes
+    tighten_every: int = 1          # ... at nodes whose depth is a multiple of this
+    tighten_camera: bool = True     # ... of the camera entries too (else only alpha) below the root
+    root_tighten_rounds: int = 4
+    workers: int = 2                # threads: the two children of a box are bounded in parallel
+
+
+@dataclass
+class SearchResult:
+    best: LocalPoint
+    lower_bound: float              # normalized units
+    relative_gap: float
+    status: str                     # 'optimal', 'node_limit', 'time_limit'
+    nodes: int
+    relaxations: int                # LP / QP / SOCP solves
+    elapsed_s: float
+    history: list = field(default_factory=list)   # (seconds, lower, upper)
+    timings: dict = field(default_factory=dict)   # seconds spent tightening, bounding, in upper bounds
+
+
+@dataclass(order=True)
+class _Node:
+    bound: float
+    order: int
+    box: Box = field(compare=False)
+    basis: object = field(compare=False, default=None)
+    depth: int = field(compare=False, default=0)
+
+
+class BranchAndBound:
+    def __init__(self, problem: BilinearProblem, settings: SearchSettings):
+        self.problem = problem
+        self.settings = settings
+        workers = max(1, int(settings.workers))
+        # one relaxation (solver instance and data) per thread; HiGHS and Clarabel release the GIL
+        self.relaxations = [McCormickRelaxation(problem, settings.orthographic) for _ in range(workers)]
+        self._lock = threading.Lock()
+        self.reference = problem.reference_objective()
+        self.variables = list(range(6 + problem.num_exemplars))
+        self.alpha_variables = list(range(6, 6 + problem.num_exemplars))
+        self.timings = {'tighten': 0.0, 'bound': 0.0, 'upper': 0.0}
+
+    # ------------------------------------------------------------------ upper bounds
+    def _candidate(self, camera, alpha) -> LocalPoint | None:
+        """The relaxation's point as an upper bound: its camera (projected to s R_12 in
+        orthographic mode) with its coefficients; when that comes within 1 % of the incumbent,
+        with the best coefficients for the camera (a convex fit). None when not worth more."""
+        camera = np.asarray(camera, dtype=float)
+        if self.settings.orthographic:
+            camera = orthographic_camera(camera)
+        alpha = np.maximum(np.asarray(alpha, dtype=float), 0.0)
+        alpha = alpha / alpha.sum() if alpha.sum() > 0 else np.full(len(alpha), 1.0 / len(alpha))
+        point = LocalPoint(camera, alpha, self.problem.objective(camera, alpha))
+        if point.objective > self.best.objective * 1.01:
+            return point
+        best_alpha, value = fit_alpha(self.problem, camera)
+        return LocalPoint(camera, best_alpha, value) if value < point.objective else point
+
+    def _offer(self, point: LocalPoint, refine: bool):
+        if refine and self.settings.local_refine:
+            refined = improve(self.problem, point.camera, point.alpha, self.settings.orthographic)
+            if refined.objective < point.objective:
+                point = refined
+        with self._lock:
+            if point.objective < self.best.objective:
+                self.best = point
+                return True
+        return False
+
+    # ------------------------------------------------------------------ search
+    def run(self, start: LocalPoint, box: Box) -> SearchResult:
+        settings = self.settings
+        clock = time.perf_counter()
+        deadline = clock + settings.time_limit_s if settings.time_limit_s > 0 else np.inf
+        self.best = start
+        counter = itertools.count()
+        history = []
+        nodes = 0
+        status = 'optimal'
+
+        def gap(lower):
+            return relative_gap(self.best.objective, lower, self.reference)
+
+        timings = self.timings
+
+        def process(box: Box, parent_bound: float, basis, depth: int, worker: int = 0, tighten: bool = True):
+            """Tighten, bound and offer the relaxation's point; None when the box is pruned."""
+            relaxation = self.relaxations[worker]
+            if settings.orthographic and not orthographic_possible(box):
+                return None
+            tic = time.perf_counter()
+            if tighten and settings.tighten and depth % max(settings.tighten_every, 1) == 0:
+                variables = self.variables if depth == 0 or settings.tighten_camera else self.alpha_variables
+                box = relaxation.tighten(box, self.best.objective, variables, basis, deadline)
+                if box is None or (settings.orthographic and not orthographic_possible(box)):
+                    timings['tighten'] += time.perf_counter() - tic
+                    return None
+            toc = time.perf_counter()
+            timings['tighten'] += toc - tic
+            result = relaxation.lower_bound(box, self.best.objective, basis)
+            tic = time.perf_counter()
+            timings['bound'] += tic - toc
+            bound = max(result.bound, parent_bound)
+            if result.camera is not None:
+                candidate = self._candidate(result.camera, result.alpha)
+                # refine (Sec. 4.3) only points that already improve on the incumbent
+                self._offer(candidate, refine=candidate.objective < self.best.objective)
+            timings['upper'] += time.perf_counter() - tic
+            if bound >= self.best.objective:
+                return None
+            return _Node(bound, next(counter), box, result.basis, depth)
+
+        pool = ThreadPoolExecutor(len(self.relaxations)) if len(self.relaxations) > 1 else None
+
+        def tighten_root(box: Box):
+            """One round over all variables, split between the workers; the bounds they prove
+            over the same box are all valid, so they are intersected."""
+            if pool is None:
+                return self.relaxations[0].tighten(box, self.best.objective, self.variables, deadline=deadline)
+            shares = [self.variables[k::len(self.relaxations)] for k in range(len(self.relaxations))]
+            results = list(pool.map(lambda k: self.relaxations[k].tighten(
+                box, self.best.objective, shares[k], deadline=deadline), range(len(shares))))
+            if any(result is None for result in results):
+                return None
+            merged = box.copy()
+            for result in results:
+                merged.camera_lo = np.maximum(merged.camera_lo, result.camera_lo)
+                merged.camera_hi = np.minimum(merged.camera_hi, result.camera_hi)
+                merged.alpha_lo = np.maximum(merged.alpha_lo, result.alpha_lo)
+                merged.alpha_hi = np.minimum(merged.alpha_hi, result.alpha_hi)
+            return None if merged.is_empty() else merged
+
+        # root: a few rounds of tightening shrink the data box before any branching
+        root_box = box
+        tic = time.perf_counter()
+        if settings.tighten:
+            for _ in range(max(settings.root_tighten_rounds, 1)):
+                before = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
+                tightened = tighten_root(root_box)
+                if tightened is None:
+                    root_box = None
+                    break
+                root_box = tightened
+                after = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
+                if after > 0.9 * before or time.perf_counter() > deadline:
+                    break
+        timings['tighten'] += time.perf_counter() - tic
+        # the root box is tightened already: bound it without another pass
+        root = process(root_box, -np.inf, None, 0, tighten=False) if root_box is not None else None
+        nodes = 1
+        heap = [root] if root is not None else []
+        lower = heap[0].bound if heap else self.best.objective
+        history.append((time.perf_counter() - clock, lower, self.best.objective))
+        while heap:
+            lower = heap[0].bound
+            if gap(lower) <= settings.epsilon:
+                break
+            if nodes >= settings.max_nodes:
+                status = 'node_limit'
+                break
+            if time.perf_counter() > deadline:
+                status = 'time_limit'
+                break
+            node = heapq.heappop(heap)
+            if node.bound >= self.best.objective:
+                continue
+            index = int(np.argmax(node.box.camera_width))
+            halves = node.box.split(index)
+            if pool is None:
+                children = [process(half, node.bound, node.basis, node.depth + 1) for half in halves]
+            else:
+                children = list(pool.map(lambda k: process(halves[k], node.bound, node.basis, node.depth + 1, k),
+                                         range(2)))
+            nodes += 2
+            for child in children:
+                if child is not None:
+                    heapq.heappush(heap, child)
+            # drop boxes the improved incumbent has pruned
+            heap = [n for n in heap if n.bound < self.best.objective]
+            heapq.heapify(heap)
+            history.append((time.perf_counter() - clock, heap[0].bound if heap else self.best.objective,
+                            self.best.objective))
+        if pool is not None:
+            pool.shutdown()
+        lower = min(heap[0].bound if heap else self.best.objective, self.best.objective)
+        return SearchResult(self.best, lower, gap(lower), status, nodes,
+                            sum(relaxation.solves for relaxation in self.relaxations),
+                            time.perf_counter() - clock, history, dict(timings))
