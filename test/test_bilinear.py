@@ -186,11 +186,9 @@ def test_l1_is_robust_to_outliers():
         scene = sec61_scene(4, 40, 0.5, rng, outlier_fraction=0.2)
         for norm in ('l1', 'l2'):
             solver = BilinearBnB(scene.exemplars, norm=norm, orthographic=False, time_limit_s=30)
-            estimate = solver.solve(scene.keypoints)
-            best = solver.last_search.best
-            problem = _problem(scene, norm)
-            camera = problem.caller_camera(best.camera)
-            errors = sec61_errors(scene, camera, estimate.translation, best.alpha)
+            solver.solve(scene.keypoints)
+            fit = solver.last_fit
+            errors = sec61_errors(scene, fit.camera, fit.offset, fit.alpha)
             totals[norm] += [errors['camera'], errors['coefficients'], errors['shape_3d']]
         fit = linear_regression_svd(scene.keypoints, scene.exemplars)
         errors = sec61_errors(scene, fit.camera, fit.offset, fit.alpha)

@@ -11,7 +11,9 @@ l = 2 j + r is then linear: u_l - sum_{k,i} X_ijk gamma_(3r+k)i - t_r.
   same value. Solved with HiGHS (dual simplex, warm-started from the parent's basis).
 - L2: the relaxation (10), minimizing the squared norm sum omega r^2 (same minimizer as the
   SOCP's norm) as a QP with Clarabel; the exact offset is zero because image and exemplars
-  are centred with the same weights.
+  are centred with the same weights. The residuals of each image row enter through the QR
+  factor of the weighted design (|b - R gamma|^2 plus a constant), which halves the
+  interior-point work against the 2 N explicit residuals.
 
 Two valid constraints strengthen the envelopes at no cost: sum_i gamma_qi = a_q (the product
 of a_q with sum(alpha) = 1, an RLT constraint), and, in orthographic mode, McCormick
@@ -41,6 +43,7 @@ import scipy.sparse as sp
 from .model import BilinearProblem
 
 INF = np.inf
+MAX_LP_SECONDS = 1.0          # a single LP that takes longer is abandoned (its bound is not used)
 _HIGHS_LOCK = threading.Lock()
 _HIGHS_READY = False
 
@@ -136,8 +139,45 @@ class McCormickRelaxation:
         self.orthographic = bool(orthographic)
         m, n = problem.num_exemplars, problem.num_points
         self.m, self.n = m, n
-        omega = problem.weights.reshape(-1)
-        self.omega = omega
+        if self.norm == 'l1':
+            # residual rows: sum_{k,i} X_ijk gamma_(3r+k)i + t_r + e+_l - e-_l = u_l (l = 2 j + r)
+            entries = np.arange(2 * n)
+            point, row = entries // 2, entries % 2
+            e_, k_, i_ = np.meshgrid(entries, np.arange(3), np.arange(m), indexing='ij')
+            residual_rows = e_.ravel()
+            residual_cols = ((3 * row[:, None, None] + k_) * m + i_).ravel()          # gamma index
+            residual_vals = problem.exemplars[i_, point[:, None, None], k_].ravel()
+            residual_rhs = problem.image.reshape(-1)
+            self.omega = problem.weights.reshape(-1)
+            self.entry_rows = row
+            self.objective_offset = 0.0
+        else:
+            # L2, compressed: per image row r, sum_j omega_jr (u_jr - D_j gamma_r)^2 with the design
+            # D_j = (X_ijk)_(k, i) equals |b_r - R_r gamma_r|^2 + c_r for the QR factorization
+            # sqrt(omega_r) D = Q_r R_r, b_r = Q_r' sqrt(omega_r) u_r; the rows become
+            # R_r gamma_r + z_r = b_r with the objective sum z^2 + c (no offset: everything is
+            # centred with these weights)
+            design = problem.exemplars.transpose(1, 2, 0).reshape(n, 3 * m)   # column k m + i
+            residual_rows, residual_cols, residual_vals, residual_rhs = [], [], [], []
+            offset, start_row = 0.0, 0
+            for r in range(2):
+                root = np.sqrt(problem.weights[:, r])
+                q_factor, r_factor = np.linalg.qr(design * root[:, None])
+                b = q_factor.T @ (root * problem.image[:, r])
+                offset += float(np.sum((root * problem.image[:, r]) ** 2) - np.sum(b ** 2))
+                rr, cc = np.nonzero(np.abs(r_factor) > 0)
+                residual_rows.append(start_row + rr)
+                residual_cols.append(3 * r * m + cc)
+                residual_vals.append(r_factor[rr, cc])
+                residual_rhs.append(b)
+                start_row += len(b)
+            residual_rows, residual_cols = np.concatenate(residual_rows), np.concatenate(residual_cols)
+            residual_vals, residual_rhs = np.concatenate(residual_vals), np.concatenate(residual_rhs)
+            self.omega = np.ones(len(residual_rhs))
+            self.objective_offset = max(offset, 0.0)
+            self.entry_rows = np.repeat([0, 1], len(residual_rhs) // 2)
+        omega = self.omega
+        entries_count = len(omega)
         # ---- variable layout
         index = 0
         self.i_camera = index; index += 6
@@ -150,26 +190,22 @@ class McCormickRelaxation:
         if self.orthographic:
             index += 9
         self.i_residual = index
-        index += 4 * n if self.norm == 'l1' else 2 * n
+        index += 2 * entries_count if self.norm == 'l1' else entries_count
         self.num_vars = index
-        # ---- rows: residual (2n) | McCormick (24 m) | RLT (6) | simplex (1) | orthographic | cutoff (L1)
-        rows, cols, vals = [], [], []
-        entries = np.arange(2 * n)
-        point, row = entries // 2, entries % 2
-        # residual rows: sum_{k,i} X_ijk gamma_(3r+k)i + t_r + e+ - e- (L1) / + r (L2) = u_l
-        e_, k_, i_ = np.meshgrid(entries, np.arange(3), np.arange(m), indexing='ij')
-        rows.append(e_.ravel())
-        cols.append((self.i_gamma + (3 * row[:, None, None] + k_) * m + i_).ravel())
-        vals.append(problem.exemplars[i_, point[:, None, None], k_].ravel())
+        # ---- rows: residual | McCormick (24 m) | RLT (6) | simplex (1) | orthographic | cutoff (L1)
+        rows, cols, vals = [residual_rows], [self.i_gamma + residual_cols], [residual_vals]
+        entries = np.arange(entries_count)
         if self.norm == 'l1':
             rows += [entries, entries, entries]
-            cols += [self.i_offset + row, self.i_residual + entries, self.i_residual + 2 * n + entries]
-            vals += [np.ones(2 * n), np.ones(2 * n), -np.ones(2 * n)]
+            cols += [self.i_offset + self.entry_rows, self.i_residual + entries,
+                     self.i_residual + entries_count + entries]
+            vals += [np.ones(entries_count), np.ones(entries_count), -np.ones(entries_count)]
         else:
             rows.append(entries)
             cols.append(self.i_residual + entries)
-            vals.append(np.ones(2 * n))
-        start = 2 * n
+            vals.append(np.ones(entries_count))
+        self.num_residual_rows = entries_count
+        start = entries_count
         # McCormick rows: row start + (q m + i) 4 + kind, entries gamma (1), alpha_i, a_q (box-dependent)
         q_, i_, kind_ = np.meshgrid(np.arange(6), np.arange(m), np.arange(4), indexing='ij')
         self.mccormick_rows = start + ((q_ * m + i_) * 4 + kind_).ravel()
@@ -195,8 +231,8 @@ class McCormickRelaxation:
         self.cutoff_row = None
         if self.norm == 'l1':
             self.cutoff_row = start
-            rows.append(np.full(4 * n, start))
-            cols.append(self.i_residual + np.arange(4 * n))
+            rows.append(np.full(2 * entries_count, start))
+            cols.append(self.i_residual + np.arange(2 * entries_count))
             vals.append(np.concatenate([omega, omega]))
             start += 1
         self.num_rows = start
@@ -214,11 +250,11 @@ class McCormickRelaxation:
         self._dynamic = {}   # name -> positions in matrix.data
         self._locate_dynamic()
         gamma_cols = slice(self.i_gamma, self.i_gamma + 6 * m)
-        self._abs_design = abs(matrix[:2 * n, gamma_cols]).tocsr()     # |X| rows of the residuals
+        self._abs_design = abs(matrix[:entries_count, gamma_cols]).tocsr()     # |X| rows of the residuals
         # ---- bounds and cost
         self.row_lo = np.zeros(self.num_rows)
         self.row_hi = np.zeros(self.num_rows)
-        self.row_lo[:2 * n] = self.row_hi[:2 * n] = problem.image.reshape(-1)
+        self.row_lo[:entries_count] = self.row_hi[:entries_count] = residual_rhs
         self.row_lo[self.simplex_row] = self.row_hi[self.simplex_row] = 1.0
         self.col_lo = np.full(self.num_vars, -INF)
         self.col_hi = np.full(self.num_vars, INF)
@@ -301,21 +337,20 @@ class McCormickRelaxation:
         if self.orthographic:
             self._set_orthographic(box)
         omega = self.omega
-        fitted = self._abs_design @ np.maximum(np.abs(gamma_lo), np.abs(gamma_hi))
-        u = self.problem.image.reshape(-1)
+        entries = self.num_residual_rows
         if self.norm == 'l1':
             cap = cutoff / omega
-            res = slice(self.i_residual, self.i_residual + 4 * n)
+            res = slice(self.i_residual, self.i_residual + 2 * entries)
             self.col_lo[res], self.col_hi[res] = 0.0, np.concatenate([cap, cap])
-            rows = np.arange(2 * n) % 2
-            reach = np.abs(u) + fitted + cap
+            fitted = self._abs_design @ np.maximum(np.abs(gamma_lo), np.abs(gamma_hi))
+            reach = np.abs(self.row_hi[:entries]) + fitted + cap
             for r in range(2):
-                bound = float(reach[rows == r].min())
+                bound = float(reach[self.entry_rows == r].min())
                 self.col_lo[self.i_offset + r], self.col_hi[self.i_offset + r] = -bound, bound
-            self.row_lo[self.cutoff_row], self.row_hi[self.cutoff_row] = -INF, cutoff
+            self.row_lo[self.cutoff_row], self.row_hi[self.cutoff_row] = -INF, cutoff - self.objective_offset
         else:
-            cap = np.sqrt(cutoff / omega)
-            res = slice(self.i_residual, self.i_residual + 2 * n)
+            cap = np.sqrt(max(cutoff - self.objective_offset, 0.0) / omega)
+            res = slice(self.i_residual, self.i_residual + entries)
             self.col_lo[res], self.col_hi[res] = -cap, cap
 
     def _set_orthographic(self, box: Box):
@@ -405,12 +440,19 @@ class McCormickRelaxation:
             self._highs = _new_highs()
         return self._highs
 
-    def _run_highs(self):
-        """Run HiGHS; on a non-optimal, non-infeasible exit retry once from scratch.
+    def _run_highs(self, deadline: float = INF):
+        """Run HiGHS (at most ``MAX_LP_SECONDS`` and until ``deadline``); on a non-optimal,
+        non-infeasible exit (e.g. a warm start that stalls) retry once from scratch.
         Returns 'optimal', 'infeasible' or HiGHS's status text."""
         import highspy
         highs = self._highs_instance()
+        status = None
         for attempt in range(2):
+            budget = min(MAX_LP_SECONDS, deadline - time.perf_counter())
+            if budget <= 0:
+                return 'time_limit'
+            # HiGHS compares time_limit with the instance's accumulated run time
+            highs.setOptionValue('time_limit', float(highs.getRunTime() + budget))
             highs.run()
             self.solves += 1
             status = highs.getModelStatus()
@@ -433,7 +475,7 @@ class McCormickRelaxation:
             return RelaxationResult(-INF, None, None, status)
         solution = highs.getSolution()
         x = np.asarray(solution.col_value)
-        bound = self.safe_bound(cost, np.asarray(solution.row_dual))
+        bound = self.safe_bound(cost, np.asarray(solution.row_dual)) + self.objective_offset
         return RelaxationResult(bound, x[:6].copy(), x[self.i_alpha:self.i_alpha + self.m].copy(), status,
                                 highs.getBasis())
 
@@ -494,20 +536,24 @@ class McCormickRelaxation:
         x, z = np.asarray(solution.x), np.asarray(solution.z)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
             return RelaxationResult(-INF, None, None, status)
-        bound = self.safe_bound(self.cost, self._generic_duals(z))
+        bound = self.safe_bound(self.cost, self._generic_duals(z)) + self.objective_offset
         return RelaxationResult(bound, x[:6].copy(), np.clip(x[self.i_alpha:self.i_alpha + self.m], 0, None),
                                 'optimal' if status == 'Solved' else status)
 
     # ------------------------------------------------------------------ box tightening
-    def tighten(self, box: Box, cutoff: float, variables, basis=None, deadline: float = INF) -> Box | None:
+    def tighten(self, box: Box, cutoff: float, variables, basis=None, deadline: float = INF,
+                bases: dict | None = None) -> Box | None:
         """Optimality-based bound tightening of the boxes Q_a and Q_alpha of eq. (3): for each
         camera entry q < 6 and coefficient 6 + i in ``variables``, minimize and maximize it over
         the relaxation of ``box`` restricted to objective <= cutoff. Each new bound is the safe
         bound of its LP (L1) or SOCP (L2), so no point of the box with objective <= cutoff is
         lost. All extremes are taken over the same relaxation (one round; the L1 LPs differ only
         in their cost, so each warm-starts from the previous one). Stops early (keeping what it
-        has, which is still valid) at ``deadline`` (time.perf_counter()). Returns the tightened
-        box, or None when the relaxation proves that no such point exists."""
+        has, which is still valid) at ``deadline`` (time.perf_counter()). ``bases`` maps
+        (variable, sign) to the optimal HiGHS basis of the same LP for a related box (the
+        parent's): each LP starts from it, which cuts the simplex iterations several-fold, and
+        the dict is updated with this box's bases for the children. Returns the tightened box,
+        or None when the relaxation proves that no such point exists."""
         self.set_box(box, cutoff)
         tightened = box.copy()
         if self.norm == 'l1':
@@ -534,7 +580,9 @@ class McCormickRelaxation:
                 cost[column] = sign
                 if self.norm == 'l1':
                     highs.changeColsCost(self.num_vars, all_columns, cost)
-                    status = self._run_highs()
+                    if bases is not None and (variable, sign) in bases:
+                        highs.setBasis(bases[(variable, sign)])
+                    status = self._run_highs(deadline)
                     if status == 'infeasible':
                         return None
                     if status != 'optimal':
@@ -542,6 +590,8 @@ class McCormickRelaxation:
                     solution = highs.getSolution()
                     value = self.safe_bound(cost, np.asarray(solution.row_dual))
                     point = np.asarray(solution.col_value)[columns]
+                    if bases is not None:
+                        bases[(variable, sign)] = highs.getBasis()
                 else:
                     value, point = self._socp_extreme(cost, cutoff, columns)
                     if value == INF:
@@ -569,7 +619,10 @@ class McCormickRelaxation:
     def _socp_extreme(self, cost, cutoff, columns):
         """Safe lower bound of cost . x over the L2 relaxation with sum omega r^2 <= cutoff, and
         the solution's values in ``columns`` (None if unusable)."""
-        solution = self._solve_clarabel(cost, False, cutoff)
+        ball = cutoff - self.objective_offset
+        if ball <= 0:
+            return INF, None
+        solution = self._solve_clarabel(cost, False, ball)
         status = str(solution.status)
         if 'Infeasible' in status and 'Almost' not in status:
             return INF, None
@@ -577,4 +630,4 @@ class McCormickRelaxation:
         if not np.all(np.isfinite(z)):
             return -INF, None
         point = x[columns] if status == 'Solved' and np.all(np.isfinite(x)) else None
-        return self.safe_bound(cost, self._generic_duals(z), ball=cutoff), point
+        return self.safe_bound(cost, self._generic_duals(z), ball=ball), point

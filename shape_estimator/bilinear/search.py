@@ -66,6 +66,7 @@ class _Node:
     box: Box = field(compare=False)
     basis: object = field(compare=False, default=None)
     depth: int = field(compare=False, default=0)
+    bases: dict | None = field(compare=False, default=None)   # tightening LPs' bases (L1)
 
 
 class BranchAndBound:
@@ -124,15 +125,17 @@ class BranchAndBound:
 
         timings = self.timings
 
-        def process(box: Box, parent_bound: float, basis, depth: int, worker: int = 0, tighten: bool = True):
+        def process(box: Box, parent_bound: float, basis, depth: int, worker: int = 0, tighten: bool = True,
+                    bases: dict | None = None):
             """Tighten, bound and offer the relaxation's point; None when the box is pruned."""
             relaxation = self.relaxations[worker]
+            bases = dict(bases) if bases is not None else {}
             if settings.orthographic and not orthographic_possible(box):
                 return None
             tic = time.perf_counter()
             if tighten and settings.tighten and depth % max(settings.tighten_every, 1) == 0:
                 variables = self.variables if depth == 0 or settings.tighten_camera else self.alpha_variables
-                box = relaxation.tighten(box, self.best.objective, variables, basis, deadline)
+                box = relaxation.tighten(box, self.best.objective, variables, basis, deadline, bases)
                 if box is None or (settings.orthographic and not orthographic_possible(box)):
                     timings['tighten'] += time.perf_counter() - tic
                     return None
@@ -149,7 +152,7 @@ class BranchAndBound:
             timings['upper'] += time.perf_counter() - tic
             if bound >= self.best.objective:
                 return None
-            return _Node(bound, next(counter), box, result.basis, depth)
+            return _Node(bound, next(counter), box, result.basis, depth, bases)
 
         pool = ThreadPoolExecutor(len(self.relaxations)) if len(self.relaxations) > 1 else None
 
@@ -157,10 +160,11 @@ class BranchAndBound:
             """One round over all variables, split between the workers; the bounds they prove
             over the same box are all valid, so they are intersected."""
             if pool is None:
-                return self.relaxations[0].tighten(box, self.best.objective, self.variables, deadline=deadline)
+                return self.relaxations[0].tighten(box, self.best.objective, self.variables, deadline=deadline,
+                                                   bases=root_bases)
             shares = [self.variables[k::len(self.relaxations)] for k in range(len(self.relaxations))]
             results = list(pool.map(lambda k: self.relaxations[k].tighten(
-                box, self.best.objective, shares[k], deadline=deadline), range(len(shares))))
+                box, self.best.objective, shares[k], deadline=deadline, bases=root_bases), range(len(shares))))
             if any(result is None for result in results):
                 return None
             merged = box.copy()
@@ -173,6 +177,7 @@ class BranchAndBound:
 
         # root: a few rounds of tightening shrink the data box before any branching
         root_box = box
+        root_bases = {}
         tic = time.perf_counter()
         if settings.tighten:
             for _ in range(max(settings.root_tighten_rounds, 1)):
@@ -187,7 +192,7 @@ class BranchAndBound:
                     break
         timings['tighten'] += time.perf_counter() - tic
         # the root box is tightened already: bound it without another pass
-        root = process(root_box, -np.inf, None, 0, tighten=False) if root_box is not None else None
+        root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases) if root_box is not None else None
         nodes = 1
         heap = [root] if root is not None else []
         lower = heap[0].bound if heap else self.best.objective
@@ -208,10 +213,11 @@ class BranchAndBound:
             index = int(np.argmax(node.box.camera_width))
             halves = node.box.split(index)
             if pool is None:
-                children = [process(half, node.bound, node.basis, node.depth + 1) for half in halves]
+                children = [process(half, node.bound, node.basis, node.depth + 1, bases=node.bases)
+                            for half in halves]
             else:
-                children = list(pool.map(lambda k: process(halves[k], node.bound, node.basis, node.depth + 1, k),
-                                         range(2)))
+                children = list(pool.map(lambda k: process(halves[k], node.bound, node.basis, node.depth + 1, k,
+                                                           bases=node.bases), range(2)))
             nodes += 2
             for child in children:
                 if child is not None:

@@ -36,7 +36,7 @@ from ..certificate import Certificate
 from ..estimate import Estimate
 from ..problem import ProblemError, ShapeProblem, validate_basis
 from ..rotations import rotation_from_two_rows
-from .baseline import svd_normalized
+from .baseline import BilinearFit, svd_normalized
 from .bounds import camera_box
 from .local import LocalPoint, fit_alpha, improve, orthographic_camera
 from .model import NORMS, BilinearProblem
@@ -87,7 +87,8 @@ class BilinearBnB:
                                        local_refine=bool(local_refine), tighten=bool(tighten),
                                        tighten_every=int(tighten_every), tighten_camera=bool(tighten_camera),
                                        workers=int(workers))
-        self.last_search = None
+        self.last_search = None      # SearchResult of the last solve (nodes, timings, history)
+        self.last_fit = None         # BilinearFit of the last solve: the affine camera, offset, alpha
 
     @property
     def orthographic(self) -> bool:
@@ -119,6 +120,9 @@ class BilinearBnB:
             settings = SearchSettings(**{**settings.__dict__, 'time_limit_s': max(remaining, 1e-3)})
         search = BranchAndBound(bilinear, settings).run(start, box)
         self.last_search = search
+        caller_camera = bilinear.caller_camera(search.best.camera)
+        self.last_fit = BilinearFit(caller_camera, bilinear.caller_offset(caller_camera, search.best.alpha),
+                                    search.best.alpha.copy())
         on_boundary = self._on_boundary(search.best.camera, lower, upper)
         return self._estimate(bilinear, search, data_box.proven, box_reason, on_boundary,
                               time.perf_counter() - start_time)
