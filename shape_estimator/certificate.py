@@ -17,8 +17,9 @@ class Certificate:
     """What is proven about an estimate.
 
     ``certified`` is True only when ``lower_bound`` (valid whatever the numerical solver did)
-    is within ``gap_tolerance`` of the estimate's objective, relative as in eq. (24), and the
-    coefficient box of eq. (18) is not active at the estimate.
+    is within ``gap_tolerance`` of the estimate's objective, relative as in eq. (24). When the
+    coefficient box of eq. (18) is active at the estimate, the relaxation's bound says nothing
+    about eq. (11) and ``lower_bound`` is the trivial 0, which certifies exact fits only.
     """
 
     certified: bool

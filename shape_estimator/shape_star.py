@@ -17,13 +17,16 @@ import scs
 
 from .certificate import (Certificate, eigenvalue_ratio, moment_spectrum, numerical_rank,
                           relative_gap, round_moment_matrix)
+from .dual_certificate import ACTIVE_COEFFICIENT, CandidateCertifier
 from .estimate import Estimate
-from .local import refine
+from .local import altern, refine
 from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .relaxation import MomentRelaxation
 
 # Coefficients within this fraction of the box edge count as touching the bound.
 BOUND_CONTACT = 1e-4
+# The local look beyond the box runs when some coefficient exceeds this fraction of the box.
+OUTSIDE_CHECK_FROM = 0.9
 
 
 RELAXATIONS = ('stiefel', 'reduced', 'full')
@@ -43,6 +46,12 @@ def moment_relaxation(num_shapes: int, relaxation: str = 'stiefel') -> MomentRel
     return MomentRelaxation(num_shapes, full=relaxation == 'full', stiefel=relaxation == 'stiefel')
 
 
+@functools.lru_cache(maxsize=16)
+def candidate_certifier(num_shapes: int, relaxation: str = 'stiefel') -> CandidateCertifier:
+    """The dual-certificate search of dual_certificate.py for one relaxation, built once."""
+    return CandidateCertifier(moment_relaxation(num_shapes, relaxation))
+
+
 class ShapeStar:
     """Certifiable solver for eq. (11) with a fixed basis.
 
@@ -54,7 +63,10 @@ class ShapeStar:
     box is doubled when the estimate touches it), ``polish`` (local refinement of the rounded
     point; it never raises the objective and keeps the certificate valid), ``relaxation``
     ('stiefel' by default, 'reduced' for Prop. 9 verbatim, 'full' for Prop. 6; see
-    moment_relaxation).
+    moment_relaxation), ``certify_candidates`` (first try to certify a local candidate, the
+    caller's initial guess or an Altern + LM solution, by a dual certificate search, see
+    dual_certificate.py; SCS runs only when that does not certify. The bound is valid either
+    way; the search only decides how fast it is found).
     """
 
     name = 'shape_star'
@@ -62,7 +74,8 @@ class ShapeStar:
     def __init__(self, basis, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
                  gap_tolerance: float = 1e-3, eps: float = 1e-8, refine_eps: float = 1e-10,
                  max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
-                 max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel'):
+                 max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel',
+                 certify_candidates: bool = True):
         self.basis = validate_basis(basis)
         self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
@@ -82,6 +95,7 @@ class ShapeStar:
         self.max_bound_expansions = int(max_bound_expansions)
         self.polish = polish
         self.relaxation = moment_relaxation(self.basis.shape[0], relaxation)
+        self.certifier = candidate_certifier(self.basis.shape[0], relaxation) if certify_candidates else None
         common = dict(eps_infeas=1e-12, max_iters=int(max_iters), verbose=False)
         if time_limit_s > 0:
             common['time_limit_secs'] = float(time_limit_s)
@@ -133,11 +147,21 @@ class ShapeStar:
         best = None
         if initial_guess is not None:
             guess_c = np.clip(normalized.to_normalized_coefficients(initial_guess[1]), 0.0, 1.0)
+            guess_r = initial_guess[0]
+        elif self.certifier is not None:
+            local = altern(normalized, upper=1.0, max_iterations=50)
+            guess_c, guess_r = local.coefficients, local.rotation
+        if initial_guess is not None or self.certifier is not None:
             # The guess is a feasible point too: when SCS stops early its rounding can be worse.
-            best = dict(self._candidate(normalized, q, guess_c, initial_guess[0]),
+            best = dict(self._candidate(normalized, q, guess_c, guess_r),
                         lower=float('-inf'), status='initial guess', ratio=float('nan'), rank=0)
+            if self.certifier is not None and not best['bound_active']:
+                certified = self._certify_candidate(normalized, q, best)
+                if certified is not None:
+                    certified['q'] = q
+                    return certified
             if self._last_dual is not None:
-                x = relaxation.moment_vector(guess_c, initial_guess[0])
+                x = relaxation.moment_vector(best['coefficients'], best['rotation'])
                 warm = (x, self._last_dual, relaxation.b - relaxation.A @ x)
         for stage in range(len(self._stages)):
             solution = self._run_scs(stage, q, warm)
@@ -152,6 +176,20 @@ class ShapeStar:
             warm = (solution['x'], solution['y'], solution['s'])
         best['q'] = q
         return best
+
+    def _certify_candidate(self, normalized: NormalizedProblem, q: np.ndarray, candidate: dict):
+        """The candidate with a dual certificate (dual_certificate.py) if one within the gap
+        tolerance is found, else None (and the caller solves the SDP)."""
+        coefficients = np.where(candidate['coefficients'] <= ACTIVE_COEFFICIENT, 0.0, candidate['coefficients'])
+        value = normalized.objective(candidate['rotation'], coefficients)
+        found = self.certifier.certify(q, coefficients, candidate['rotation'])
+        # max(., 0): the trivial bound, as in _estimate (it certifies exact fits).
+        if relative_gap(value, max(found.lower_bound, 0.0), float(q[0])) > self.gap_tolerance:
+            return None
+        # The moment vector of the candidate is optimal for the relaxation: rank one.
+        return dict(candidate, coefficients=coefficients, value=value, lower=found.lower_bound,
+                    status=f'dual certificate of a local candidate ({found.evaluations} spectra)',
+                    ratio=float('inf'), rank=1)
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
         """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""
@@ -178,8 +216,9 @@ class ShapeStar:
             if polished.objective <= value:
                 coefficients, rotation, value = polished.coefficients, polished.rotation, polished.objective
         bound_active = bool(np.any(coefficients >= 1.0 - BOUND_CONTACT))
-        if not bound_active:
-            # Does a better point lie just outside the box? (A local check, not a proof.)
+        if not bound_active and np.max(coefficients, initial=0.0) > OUTSIDE_CHECK_FROM:
+            # Does a better point lie just outside the box? (A local check, not a proof; far
+            # inside the box the polished point is a stationary point the check cannot leave.)
             outside = refine(normalized, coefficients, rotation, upper=np.inf, max_iterations=20)
             bound_active = bool(np.any(outside.coefficients > 1.0)
                                 and outside.objective < value - 1e-9 * max(value, q[0]))
@@ -187,19 +226,20 @@ class ShapeStar:
 
     def _estimate(self, normalized: NormalizedProblem, result: dict, elapsed: float) -> Estimate:
         problem = normalized.problem
-        lower = result['lower']
-        if result['bound_active']:
-            # The relaxation's bound holds for the box problem only; for eq. (11) itself the one
-            # bound we can vouch for is the trivial one (every term of eq. (11) is >= 0).
-            box_lower = lower * normalized.objective_scale
-            lower = 0.0
+        box_lower = result['lower'] * normalized.objective_scale
+        # The relaxation's bound holds for the box problem; for eq. (11) itself, and always, the
+        # trivial bound 0 holds too (every term of eq. (11) is >= 0). With the box active it is
+        # the only one we can vouch for; it certifies exact fits (noise-free views).
+        lower = 0.0 if result['bound_active'] else max(result['lower'], 0.0)
         gap = relative_gap(result['value'], lower, reference=float(result['q'][0]))
-        certified = gap <= self.gap_tolerance and not result['bound_active']
-        if result['bound_active']:
-            reason = ('coefficient bound active: the optimum over the box 0 <= c <= coefficient_bound '
-                      f'(lower bound {box_lower:.6g} over the box) may not be the optimum of eq. (11)')
+        certified = gap <= self.gap_tolerance
+        if certified and (result['bound_active'] or lower == 0.0):
+            reason = f'exact fit: the objective is within relative gap {gap:.2e} of the trivial bound 0'
         elif certified:
             reason = f'global optimum over 0 <= c <= coefficient_bound, relative gap {gap:.2e}'
+        elif result['bound_active']:
+            reason = ('coefficient bound active: the optimum over the box 0 <= c <= coefficient_bound '
+                      f'(lower bound {box_lower:.6g} over the box) may not be the optimum of eq. (11)')
         else:
             reason = f'relative gap {gap:.2e} exceeds {self.gap_tolerance:.1e} (solver status {result["status"]})'
         certificate = Certificate(

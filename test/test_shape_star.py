@@ -57,7 +57,9 @@ def _check_estimate(estimate, problem: ShapeProblem, gap_tolerance=GAP_TOLERANCE
     if np.isfinite(cert.lower_bound):
         expected_gap = max(estimate.objective - cert.lower_bound, 0.0) / denominator
         assert cert.relative_gap == pytest.approx(expected_gap, rel=1e-6, abs=1e-9)
-    assert cert.certified == (cert.relative_gap <= gap_tolerance and not cert.coefficient_bound_active)
+    assert cert.certified == (cert.relative_gap <= gap_tolerance)
+    if cert.coefficient_bound_active:   # the relaxation says nothing about eq. (11): only the trivial bound
+        assert cert.lower_bound == 0.0
     assert np.all(estimate.coefficients <= cert.coefficient_bound * (1 + 1e-9))
     result = json.loads(json.dumps(estimate.to_dict()))
     assert {'rotation', 'translation', 'coefficients', 'objective', 'certificate', 'solve_time_s', 'solver'} <= set(result)

@@ -1,0 +1,257 @@
+"""Certify a candidate instead of solving the SDP blind (issue 8's dual-certificate route).
+
+For a feasible point x* of eq. (12) with moment vector m = m(x*) (rank-one, primal feasible
+for the relaxation of relaxation.py), a dual vector d of the SCS form (A y + s = b, s in the
+cones; dual: A^T d + q = 0, d in the cones) proves f(x*) optimal when, in addition,
+complementary slackness holds:
+
+    Y_M u_M = 0                  u_M = the moment basis at x*   (the SOS Gram matrix S_0 of
+                                                                  Prop. 9 annihilates m2(x*))
+    Y_g u_g = 0                  u_g = [1, r*], for every localizing matrix whose polynomial
+                                 g (c_k or 1 - c_k^2) is positive at x*
+
+(for active constraints, c_k = 0, the multiplier is free). These equalities and A^T d = -q
+are linear in d and imply -b . d = f(x*), the exact bound. What remains is to find a point
+of that affine set whose blocks are positive semidefinite. The feasible directions are
+orthogonal to u, so the search works on the blocks restricted to u's complement; L-BFGS
+minimizes the squared negative part of their spectra and stops at the first point with none.
+The affine set is handled exactly by an orthogonal projector built from a sparse factorization
+of A^T A (once per relaxation) and a small Gram matrix of the face equations (per candidate).
+
+Whatever the search reaches, the bound reported is relaxation.valid_lower_bound of the final d
+(the dual residual and any negative eigenvalue are charged against it), so a wrong or
+inaccurate candidate gives a weak bound, never a false one. Typically a few tens of
+eigenvalue decompositions certify a globally optimal candidate; a non-optimal candidate (a
+local minimum) makes the face-restricted set empty and the search ends without a certificate.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .relaxation import MomentRelaxation
+
+# A coefficient at or below this (normalized units, box [0, 1]) is treated as the active
+# constraint c_k = 0: its localizing multiplier is left free. Callers snap such entries to 0.
+ACTIVE_COEFFICIENT = 1e-9
+
+
+@dataclass(frozen=True)
+class CandidateCertificate:
+    lower_bound: float        # valid lower bound of the relaxation (normalized units)
+    objective: float          # q . m(x*), the candidate's objective
+    dual: np.ndarray          # the SCS-form dual vector d found
+    evaluations: int          # spectra computed by the search
+    found: bool               # the face-restricted blocks became positive semidefinite
+    seconds: float
+
+
+class CandidateCertifier:
+    """Dual certificate search for candidates of one MomentRelaxation (built once per K)."""
+
+    def __init__(self, relaxation: MomentRelaxation):
+        self.relaxation = relaxation
+        A = relaxation.A.tocsc()
+        self._A = A
+        self._AT = A.T.tocsr()
+        # A^T A is block diagonal with small blocks (each moment couples only to the few others
+        # that share an equality or a localizing entry), so its inverse is sparse and exact.
+        self._gram_inverse = _block_diagonal_inverse((self._AT @ A).tocsr())
+        self._A_gram_inverse = (A @ self._gram_inverse).tocsr()
+        self.num_duals = A.shape[0]
+        slices = relaxation._svec_slices
+        # Block 0 is the moment matrix; blocks 1..2K the localizing matrices of c_k and
+        # 1 - c_k^2, all of one size and stored one after the other.
+        self._moment = _BlockLayout(*slices[0])
+        self._localizing = _BlockLayout(*slices[1])
+        self._localizing_start = slices[1][0]
+        self._localizing_count = len(slices) - 1
+        self._localizing_stop = slices[-1][1]
+        assert self._localizing_stop - self._localizing_start == self._localizing_count * self._localizing.length
+        self._moment_basis_ids = np.array([relaxation.index[m] for m in relaxation.moment_basis])
+        self._localizing_basis_ids = np.array([relaxation.index[m] for m in relaxation.localizing_basis])
+
+    # ------------------------------------------------------------------ linear algebra
+    def _project_null(self, v: np.ndarray) -> np.ndarray:
+        """Orthogonal projection onto {d : A^T d = 0}."""
+        return v - self._A_gram_inverse @ (self._AT @ v)
+
+    def _face_map(self, moment_u: np.ndarray, localizing_u: np.ndarray, constrained: np.ndarray):
+        """Sparse F with F d = [Y_M u_M; Y_g u_g for each constrained localizing block]."""
+        rows, cols, vals = [], [], []
+        layouts = [(self._moment, self._moment.start, moment_u)]
+        layouts += [(self._localizing, self._localizing_start + b * self._localizing.length, localizing_u)
+                    for b in np.flatnonzero(constrained)]
+        offset = 0
+        for layout, start, u in layouts:
+            entries = start + np.arange(layout.length)
+            off = layout.lower_i != layout.lower_j
+            rows += [offset + layout.lower_i, offset + layout.lower_j[off]]
+            cols += [entries, entries[off]]
+            vals += [u[layout.lower_j] / layout.scale, u[layout.lower_i[off]] / layout.scale[off]]
+            offset += layout.size
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(offset, self.num_duals))
+
+    # ------------------------------------------------------------------ the search
+    def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 60,
+                margin: float = 0.0, congruence=None) -> CandidateCertificate:
+        """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
+        <= ACTIVE_COEFFICIENT are taken as c_k = 0). ``margin`` asks the face spectra to exceed it."""
+        tic = time.perf_counter()
+        relaxation = self.relaxation
+        K = relaxation.num_shapes
+        coefficients = np.where(np.asarray(coefficients, dtype=float) <= ACTIVE_COEFFICIENT, 0.0, coefficients)
+        moments = relaxation.moment_vector(coefficients, rotation)
+        objective = float(q @ moments)
+        moment_u = moments[self._moment_basis_ids]
+        localizing_u = moments[self._localizing_basis_ids]
+        # Localizing blocks 0..K-1 belong to c_k >= 0 (constrained unless c_k = 0), K..2K-1 to
+        # 1 - c_k^2 >= 0 (constrained: the candidate lies inside the box).
+        constrained = np.concatenate([coefficients > 0.0, np.ones(K, dtype=bool)])
+        F = self._face_map(moment_u, localizing_u, constrained)
+        # The projector onto {A^T d = 0, F d = 0} is P_A (I - F^T (F P_A F^T)^-1 F P_A), with
+        # P_A the projector onto null(A^T); F P_A F^T = F F^T - (F A) (A^T A)^-1 (F A)^T.
+        FA = F @ self._A
+        face_gram = (F @ F.T - FA @ self._gram_inverse @ FA.T).toarray()
+        # The face equations are dependent (a few zero eigenvalues): a tiny ridge keeps the
+        # Cholesky factor defined; along those directions P_A F^T is ~0, so nothing changes.
+        face_gram += np.eye(len(face_gram)) * (1e-11 * np.trace(face_gram) / len(face_gram) + 1e-300)
+        factor = scipy.linalg.cho_factor(face_gram)
+        Ft = F.T.tocsr()
+
+        def project(v):
+            v_null = self._project_null(v)
+            return self._project_null(v - Ft @ scipy.linalg.cho_solve(factor, F @ v_null))
+
+        # The least-norm d with A^T d = -q, then moved inside null(A^T) until F d = 0.
+        d0 = -self._A_gram_inverse @ q
+        d0 = d0 - self._project_null(Ft @ scipy.linalg.cho_solve(factor, F @ d0))
+
+        if congruence is None:
+            moment_face = _complement(moment_u)
+        else:
+            moment_face = congruence @ _complement(np.linalg.solve(congruence, moment_u))
+        localizing_face = _complement(localizing_u)
+        free = ~constrained
+        evaluations = 0
+        found = {}
+
+        class Feasible(Exception):
+            pass
+
+        def penalty(s):
+            nonlocal evaluations
+            evaluations += 1
+            # L-BFGS steps are combinations of projected gradients, so s stays in the range of
+            # the projector (up to round-off, which the final valid bound absorbs).
+            d = d0 + s
+            gradient = np.zeros_like(d)
+            total, smallest = 0.0, np.inf
+            moment_block = self._moment.unpack(d[self._moment.start:self._moment.stop][None])[0]
+            localizing_blocks = self._localizing.unpack(
+                d[self._localizing_start:self._localizing_stop].reshape(self._localizing_count, -1))
+            derivatives = []
+            # The moment block: only the eigenpairs below the margin matter (LAPACK's MRRR
+            # subset is about twice as fast as the full decomposition here).
+            reduced = moment_face.T @ moment_block @ moment_face
+            spectrum, basis = scipy.linalg.eigh(reduced, subset_by_value=(-np.inf, margin), driver='evr',
+                                                check_finite=False)
+            if len(spectrum):
+                smallest = float(spectrum[0])
+                negative = spectrum - margin
+                total += float(negative @ negative)
+                basis = moment_face @ basis
+                derivatives.append(((basis * (2.0 * negative)) @ basis.T)[None])
+            else:
+                derivatives.append(np.zeros((1, self._moment.size, self._moment.size)))
+            for blocks, face in ((localizing_blocks[constrained], localizing_face[None]),
+                                 (localizing_blocks[free], None)):
+                if len(blocks) == 0:
+                    derivatives.append(blocks)
+                    continue
+                if face is None:
+                    spectra, bases = np.linalg.eigh(blocks)
+                else:
+                    spectra, bases = np.linalg.eigh(np.swapaxes(face, 1, 2) @ blocks @ face)
+                    bases = face @ bases
+                smallest = min(smallest, float(spectra[:, 0].min()))
+                negative = np.minimum(spectra - margin, 0.0)
+                total += float(np.sum(negative ** 2))
+                derivatives.append((bases * (2.0 * negative)[:, None, :]) @ np.swapaxes(bases, 1, 2))
+            if smallest >= margin or evaluations >= max_evaluations:
+                found.update(d=d, feasible=smallest >= margin)
+                raise Feasible
+            gradient[self._moment.start:self._moment.stop] = self._moment.pack(derivatives[0])[0]
+            localizing = np.empty((self._localizing_count, self._localizing.length))
+            localizing[constrained] = self._localizing.pack(derivatives[1])
+            localizing[free] = self._localizing.pack(derivatives[2])
+            gradient[self._localizing_start:self._localizing_stop] = localizing.ravel()
+            return total, project(gradient)
+
+        try:
+            result = scipy.optimize.minimize(penalty, np.zeros_like(d0), jac=True, method='L-BFGS-B',
+                                             options=dict(maxiter=max_evaluations, maxfun=max_evaluations,
+                                                          gtol=0.0, ftol=0.0))
+            found.update(d=d0 + result.x, feasible=False)   # L-BFGS stopped first
+        except Feasible:
+            pass
+        d = found['d']
+        return CandidateCertificate(lower_bound=relaxation.valid_lower_bound(q, d), objective=objective, dual=d,
+                                    evaluations=evaluations, found=bool(found['feasible']),
+                                    seconds=time.perf_counter() - tic)
+
+
+class _BlockLayout:
+    """svec layout of one PSD cone of the SCS data (lower triangle by columns, off-diagonal
+    entries times sqrt(2)); unpack/pack work on stacks of blocks."""
+
+    def __init__(self, start, stop, lower_i, lower_j):
+        self.start, self.stop = int(start), int(stop)
+        self.lower_i, self.lower_j = lower_i, lower_j
+        self.size = int(lower_i.max()) + 1
+        self.length = len(lower_i)
+        self.scale = np.where(lower_i == lower_j, 1.0, np.sqrt(2.0))
+
+    def unpack(self, entries: np.ndarray) -> np.ndarray:
+        blocks = np.zeros((len(entries), self.size, self.size))
+        values = entries / self.scale
+        blocks[:, self.lower_i, self.lower_j] = values
+        blocks[:, self.lower_j, self.lower_i] = values
+        return blocks
+
+    def pack(self, derivatives: np.ndarray) -> np.ndarray:
+        """Gradient in svec entries of a function whose gradient in the symmetric blocks is given."""
+        return derivatives[:, self.lower_i, self.lower_j] * self.scale
+
+
+def _complement(u: np.ndarray) -> np.ndarray:
+    """An orthonormal basis (columns) of the complement of u: the Householder reflection that
+    maps e_0 to -+u/|u| has it as its other columns."""
+    w = u / np.linalg.norm(u)
+    w[0] += 1.0 if w[0] >= 0 else -1.0
+    w /= np.linalg.norm(w)
+    return (np.eye(len(u)) - 2.0 * np.outer(w, w))[:, 1:]
+
+
+def _block_diagonal_inverse(matrix: sp.csr_matrix) -> sp.csr_matrix:
+    """The inverse of a sparse symmetric positive definite matrix whose graph splits into small
+    connected components, inverted block by block."""
+    count, labels = connected_components(matrix, directed=False)
+    order = np.argsort(labels, kind='stable')
+    boundaries = np.flatnonzero(np.diff(labels[order])) + 1
+    rows, cols, vals = [], [], []
+    dense = matrix.tocsc()
+    for members in np.split(order, boundaries):
+        block = dense[members][:, members].toarray()
+        inverse = np.linalg.inv(block)
+        rows.append(np.repeat(members, len(members)))
+        cols.append(np.tile(members, len(members)))
+        vals.append(inverse.ravel())
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=matrix.shape)
