@@ -101,7 +101,7 @@ class CandidateCertifier:
 
     # ------------------------------------------------------------------ the search
     def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 60,
-                margin: float = 0.0, congruence=None) -> CandidateCertificate:
+                margin: float = 0.0) -> CandidateCertificate:
         """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
         <= ACTIVE_COEFFICIENT are taken as c_k = 0). ``margin`` asks the face spectra to exceed it."""
         tic = time.perf_counter()
@@ -134,10 +134,7 @@ class CandidateCertifier:
         d0 = -self._A_gram_inverse @ q
         d0 = d0 - self._project_null(Ft @ scipy.linalg.cho_solve(factor, F @ d0))
 
-        if congruence is None:
-            moment_face = _complement(moment_u)
-        else:
-            moment_face = congruence @ _complement(np.linalg.solve(congruence, moment_u))
+        moment_face = _complement(moment_u)
         localizing_face = _complement(localizing_u)
         free = ~constrained
         evaluations = 0

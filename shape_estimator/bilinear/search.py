@@ -43,6 +43,7 @@ class SearchSettings:
     tighten_every: int = 1          # ... at nodes whose depth is a multiple of this
     tighten_camera: bool = True     # ... of the camera entries too (else only alpha) below the root
     root_tighten_rounds: int = 4
+    root_shrink: float = 0.9        # ... stopped once a round keeps more than this fraction of the widths
     workers: int = 2                # threads: the two children of a box are bounded in parallel
 
 
@@ -188,7 +189,7 @@ class BranchAndBound:
                     break
                 root_box = tightened
                 after = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
-                if after > 0.9 * before or time.perf_counter() > deadline:
+                if after > settings.root_shrink * before or time.perf_counter() > deadline:
                     break
         timings['tighten'] += time.perf_counter() - tic
         # the root box is tightened already: bound it without another pass
