@@ -24,6 +24,8 @@ from .solvers import estimate_from_normalized
 INNER_SOLVERS = ('local', 'shape_star')
 # Noise-bound multipliers of the continuation retried after a collapse (loose to exact).
 COLLAPSE_RETRY_BOUND_FACTORS = (10.0, 3.0, 1.0)
+# Altern iterations of the local first solve (LM finishes; more change nothing measurable).
+FIRST_ALTERN_ITERATIONS = 10
 
 
 def gnc_weights(residuals_sq: np.ndarray, noise_bound_sq: float, mu: float) -> np.ndarray:
@@ -54,9 +56,13 @@ class ShapeSharp:
     the final weights, whose certificate is the one reported.
 
     noise_bound: cbar of eq. (27), the largest inlier residual, in pixels.
-    inner_solver: 'local' (default; the first iteration is a certified Shape* solve, the
-    following ones a Levenberg-Marquardt polish warm-started from the previous iterate) or
-    'shape_star' (a Shape* solve at every iteration, as in the paper; slower).
+    inner_solver: 'local' (default: Levenberg-Marquardt warm-started from the previous iterate,
+    ``inner_iterations`` steps per GNC iteration; weights change a little per iteration, so
+    one step tracks the minimizer) or 'shape_star' (a Shape* solve at every iteration, as in
+    the paper; slower). first_solver: the first iteration (all weights 1) with 'local'
+    (Altern from the mean shape + LM; default) or 'shape_star' (a global solve). Measured at
+    70 % outliers, K = 5 (20 trials): both reach the truth equally often (19 and 18 of 20),
+    the local start in a third of the time (bench/bench_camera_rate.py).
     mu_growth (1.4) and the initial mu follow the authors' GNC settings: mu_0 makes the
     surrogate convex for the first residuals, and growth 1.4 trades speed against the risk of
     freezing weights too early. Stops when the weights are binary and the TLS cost no longer
@@ -72,7 +78,7 @@ class ShapeSharp:
     def __init__(self, basis, noise_bound: float, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
                  inner_solver: str = 'local', mu_growth: float = 1.4, max_iterations: int = 100,
                  tolerance: float = 1e-6, inlier_threshold: float = 0.5, retry_on_collapse: bool = True,
-                 **shape_star_options):
+                 inner_iterations: int = 1, first_solver: str = 'local', **shape_star_options):
         self.basis = validate_basis(basis)
         if not (np.isfinite(noise_bound) and noise_bound > 0):
             raise ProblemError('noise_bound', f'must be a positive number of pixels, got {noise_bound}')
@@ -84,6 +90,12 @@ class ShapeSharp:
             raise ProblemError('max_iterations', 'must be >= 1')
         if not 0.0 < inlier_threshold < 1.0:
             raise ProblemError('inlier_threshold', 'must be in (0, 1)')
+        if inner_iterations < 1:
+            raise ProblemError('inner_iterations', 'must be >= 1')
+        if first_solver not in INNER_SOLVERS:
+            raise ProblemError('first_solver', f'unknown solver {first_solver!r}; choose one of {INNER_SOLVERS}')
+        self.first_solver = first_solver
+        self.inner_iterations = int(inner_iterations)
         self.noise_bound = float(noise_bound)
         self.inner_solver = inner_solver
         self.mu_growth = float(mu_growth)
@@ -102,13 +114,18 @@ class ShapeSharp:
         """Weighted least squares eq. (A37) with the current weights: (R, c, residuals^2)."""
         weighted = ShapeProblem(problem.keypoints, problem.basis, problem.weights * gnc_weights_now,
                                 problem.alpha, problem.sx, problem.sy)
-        if self.inner_solver == 'shape_star' or previous is None:
+        if self.inner_solver == 'shape_star' or (previous is None and self.first_solver == 'shape_star'):
             estimate = self.certifier.solve_problem(weighted)
             rotation, coefficients = estimate.rotation, estimate.coefficients
+        elif previous is None:   # Altern from the mean shape, then LM
+            normalized = NormalizedProblem.from_problem(weighted)
+            coarse = altern(normalized, max_iterations=FIRST_ALTERN_ITERATIONS)
+            local = refine(normalized, coarse.coefficients, coarse.rotation, max_iterations=30)
+            rotation, coefficients = local.rotation, normalized.to_caller_coefficients(local.coefficients)
         else:
             normalized = NormalizedProblem.from_problem(weighted)
             start_c = normalized.to_normalized_coefficients(previous[1])
-            local = refine(normalized, start_c, previous[0], upper=np.inf, max_iterations=30)
+            local = refine(normalized, start_c, previous[0], upper=np.inf, max_iterations=self.inner_iterations)
             rotation, coefficients = local.rotation, normalized.to_caller_coefficients(local.coefficients)
         translation = weighted.optimal_translation(rotation, coefficients)
         residuals_sq = np.sum(problem.residuals(rotation, translation, coefficients) ** 2, axis=1)

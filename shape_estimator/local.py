@@ -162,7 +162,8 @@ def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
             damping = max(damping / 10.0, 1e-12)
             if improvement <= tolerance * max(value, 1e-300) or np.linalg.norm(step) < 1e-13:
                 break
-            residuals, jac = _jacobian(problem, c, R)
+            if iterations < max_iterations:   # (the last iteration needs no new Jacobian)
+                residuals, jac = _jacobian(problem, c, R)
         else:
             damping *= 10.0
             if damping > 1e8:

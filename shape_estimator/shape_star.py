@@ -182,9 +182,12 @@ class ShapeStar:
         tolerance is found, else None (and the caller solves the SDP)."""
         coefficients = np.where(candidate['coefficients'] <= ACTIVE_COEFFICIENT, 0.0, candidate['coefficients'])
         value = normalized.objective(candidate['rotation'], coefficients)
+        if relative_gap(value, 0.0, float(q[0])) <= self.gap_tolerance:
+            # An exact fit: the trivial bound 0 (see _estimate) certifies it, no search needed.
+            return dict(candidate, coefficients=coefficients, value=value, lower=0.0,
+                        status='exact fit of a local candidate', ratio=float('inf'), rank=1)
         found = self.certifier.certify(q, coefficients, candidate['rotation'])
-        # max(., 0): the trivial bound, as in _estimate (it certifies exact fits).
-        if relative_gap(value, max(found.lower_bound, 0.0), float(q[0])) > self.gap_tolerance:
+        if relative_gap(value, found.lower_bound, float(q[0])) > self.gap_tolerance:
             return None
         # The moment vector of the candidate is optimal for the relaxation: rank one.
         return dict(candidate, coefficients=coefficients, value=value, lower=found.lower_bound,

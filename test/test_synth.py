@@ -236,10 +236,12 @@ def test_cli_writes_scene_and_truth(tmp_path, capsys):
 # SCS needs about 10^5 iterations on this basis before the Shape* relaxation certifies (tight:
 # relative gap 2.3e-4, eigenvalue ratio 1.7e9 on the noisy seed 0, 680 s on a loaded 2-core
 # machine); with the default 20000 iterations it stops at 'solved (inaccurate)' with gaps of
-# 10 to 10^3. Noise-free, the optimum is 0 and the gap is measured against 1e-6 f_0
-# (certificate.ABSOLUTE_GAP_FLOOR): even 200000 iterations leave a gap of 3.3 (xfail below). The fast test therefore runs Shape* with a time limit and checks what it must get
-# right without converging (the polished pose and shape, a valid lower bound); the certification
-# test runs on request: SHAPE_ESTIMATOR_SLOW_TESTS=1.
+# 10 to 10^3; the dual certificate search of dual_certificate.py (which certifies Sec. 7.1
+# problems in a few spectra) stalls too (face spectrum from -6e-4 to 160 after 300 steps).
+# Noise-free, the optimum is 0: the trivial bound certifies the exact fit (test below, fast).
+# The fast noisy test therefore runs Shape* with a time limit and checks what it must get right
+# without converging (the polished pose and shape, a valid lower bound); the noisy
+# certification test runs on request: SHAPE_ESTIMATOR_SLOW_TESTS=1.
 SLOW_TESTS = os.environ.get('SHAPE_ESTIMATOR_SLOW_TESTS') == '1'
 
 
@@ -277,14 +279,24 @@ def test_shape_star_recovers_car_pose_and_shape(time_limited_shape_star, noise_p
         assert estimate.certificate.relative_gap <= estimate.certificate.gap_tolerance
 
 
-NOISE_FREE_NOT_CERTIFIED = pytest.mark.xfail(strict=True, reason=(
-    'measured: 200000 SCS iterations (866 s) end "solved (inaccurate - reached max_iters)", relative gap 3.3, '
-    'eigenvalue ratio 50, rank 5, bound inactive; the pose and shape are exact (polish), the bound is not'))
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_shape_star_certifies_noise_free_car_views(seed):
+    """An exact fit is certified by the trivial bound 0 (every term of eq. (11) is >= 0; the
+    gap is measured against 1e-6 f_0, certificate.ABSOLUTE_GAP_FLOOR), with the pose and shape."""
+    scene = generate_scene(CAR, SceneConfig(camera='weak', noise_px=0.0), seed)
+    estimate = ShapeStar(CAR.shapes).solve(scene.keypoints, scene.weights)
+    certificate = estimate.certificate
+    assert certificate.certified, certificate.to_dict()
+    assert certificate.relative_gap <= 1e-3 and certificate.lower_bound == 0.0
+    truth = scene.truth
+    problem = ShapeProblem.create(scene.keypoints, scene.basis, scene.weights)
+    true_objective = problem.objective(truth.rotation, truth.translation, truth.coefficients)
+    assert estimate.objective <= max(true_objective, 1e-9 * float(np.sum(scene.keypoints ** 2)))
+    check_recovery(estimate, scene, 1e-3, 1e-4)
 
 
 @pytest.mark.skipif(not SLOW_TESTS, reason='about 10 minutes per solve: set SHAPE_ESTIMATOR_SLOW_TESTS=1')
-@pytest.mark.parametrize('noise_px, rotation_deg, shape_error', [
-    pytest.param(0.0, 1e-3, 1e-4, marks=NOISE_FREE_NOT_CERTIFIED), (1.0, 1.0, 0.02)])
+@pytest.mark.parametrize('noise_px, rotation_deg, shape_error', [(1.0, 1.0, 0.02)])
 def test_shape_star_certifies_on_the_car_model(noise_px, rotation_deg, shape_error):
     solver = ShapeStar(CAR.shapes, max_iters=200000)
     scene = generate_scene(CAR, SceneConfig(camera='weak', noise_px=noise_px), 0)
