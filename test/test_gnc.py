@@ -290,15 +290,26 @@ def test_reported_certificate_is_shape_star_on_the_final_inliers(half_outliers):
     assert estimate.certificate.relative_gap <= estimate.certificate.gap_tolerance
 
 
-def test_local_inner_solver_is_reported_and_runs_shape_star_only_at_start_and_end(half_outliers):
+def test_local_inner_solver_is_reported_and_runs_shape_star_only_at_the_end(half_outliers):
     problem, keypoints, _ = half_outliers
     solver = ShapeSharp(problem.basis, noise_bound=NOISE_BOUND, inner_solver='local')
     calls = counting_certifier(solver)
     estimate = solver.solve(keypoints)
     assert estimate.inner_solver == 'local' and estimate.solver == 'shape_sharp'
     assert estimate.iterations > 2
-    assert len(calls) == 2          # the first iteration and the final certificate
+    assert len(calls) == 1          # the final certificate only (first_solver='local')
     np.testing.assert_array_equal(calls[-1].weights, estimate.inliers.astype(float))
+
+
+def test_shape_star_first_solver_runs_shape_star_at_start_and_end(half_outliers):
+    problem, keypoints, _ = half_outliers
+    solver = ShapeSharp(problem.basis, noise_bound=NOISE_BOUND, first_solver='shape_star')
+    calls = counting_certifier(solver)
+    estimate = solver.solve(keypoints)
+    assert len(calls) == 2          # the first iteration (all weights 1) and the final certificate
+    np.testing.assert_array_equal(calls[0].weights, np.ones(len(keypoints)))
+    np.testing.assert_array_equal(calls[-1].weights, estimate.inliers.astype(float))
+    assert estimate.certificate.certified and rotation_angle_deg(estimate.rotation, problem.rotation) < 1.0
 
 
 def small_problem(outlier_rate, seed=7):

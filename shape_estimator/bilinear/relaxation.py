@@ -68,6 +68,7 @@ def _new_highs():
             highs = highspy.Highs()
     highs.setOptionValue('output_flag', False)
     highs.setOptionValue('presolve', 'off')      # presolve would discard the warm-start basis
+    if os.environ.get('BB_EDGE'): highs.setOptionValue('simplex_dual_edge_weight_strategy', int(os.environ['BB_EDGE']))
     return highs
 
 
@@ -267,6 +268,7 @@ class McCormickRelaxation:
         self._highs = None
         self._basis = None
         self.solves = 0
+        self.iterations = 0       # simplex iterations (L1)
 
     # ------------------------------------------------------------------ construction helpers
     def _orthographic_rows(self, start, rows, cols, vals):
@@ -455,6 +457,7 @@ class McCormickRelaxation:
             highs.setOptionValue('time_limit', float(highs.getRunTime() + budget))
             highs.run()
             self.solves += 1
+            self.iterations += int(highs.getInfo().simplex_iteration_count)
             status = highs.getModelStatus()
             if status == highspy.HighsModelStatus.kOptimal:
                 return 'optimal'
@@ -542,7 +545,7 @@ class McCormickRelaxation:
 
     # ------------------------------------------------------------------ box tightening
     def tighten(self, box: Box, cutoff: float, variables, basis=None, deadline: float = INF,
-                bases: dict | None = None) -> Box | None:
+                bases: dict | None = None, sequential: bool = False) -> Box | None:
         """Optimality-based bound tightening of the boxes Q_a and Q_alpha of eq. (3): for each
         camera entry q < 6 and coefficient 6 + i in ``variables``, minimize and maximize it over
         the relaxation of ``box`` restricted to objective <= cutoff. Each new bound is the safe
@@ -601,6 +604,7 @@ class McCormickRelaxation:
                 if not np.isfinite(value):
                     continue
                 # value is a safe lower bound of sign * x over the relaxation
+                before = tightened.camera_width.sum() + (tightened.alpha_hi - tightened.alpha_lo).sum()
                 if variable < 6:
                     if sign > 0:
                         tightened.camera_lo[variable] = max(tightened.camera_lo[variable], value)
@@ -612,6 +616,20 @@ class McCormickRelaxation:
                         tightened.alpha_lo[i] = max(tightened.alpha_lo[i], value)
                     else:
                         tightened.alpha_hi[i] = min(tightened.alpha_hi[i], -value)
+                if sequential:
+                    after = tightened.camera_width.sum() + (tightened.alpha_hi - tightened.alpha_lo).sum()
+                    width = (highs_[position] - lows[position])
+                    if before - after > 1e-2 * width:
+                        # Gauss-Seidel: the next LPs see the tighter envelopes (still a valid
+                        # relaxation of the points of ``box`` with objective <= cutoff)
+                        if tightened.is_empty():
+                            return None
+                        self.set_box(tightened, cutoff)
+                        if self.norm == 'l1':
+                            current = highs.getBasis()
+                            highs.passModel(self._lp(cost))
+                            highs.setBasis(current)
+                        seen_lo, seen_hi = np.full(len(columns), INF), np.full(len(columns), -INF)
         if tightened.is_empty():
             return None
         return tightened

@@ -44,6 +44,7 @@ class SearchSettings:
     tighten_camera: bool = True     # ... of the camera entries too (else only alpha) below the root
     root_tighten_rounds: int = 4
     root_shrink: float = 0.9        # ... stopped once a round keeps more than this fraction of the widths
+    sequential: bool = False        # Gauss-Seidel tightening: each new bound enters the next LPs
     workers: int = 2                # threads: the two children of a box are bounded in parallel
 
 
@@ -136,7 +137,8 @@ class BranchAndBound:
             tic = time.perf_counter()
             if tighten and settings.tighten and depth % max(settings.tighten_every, 1) == 0:
                 variables = self.variables if depth == 0 or settings.tighten_camera else self.alpha_variables
-                box = relaxation.tighten(box, self.best.objective, variables, basis, deadline, bases)
+                box = relaxation.tighten(box, self.best.objective, variables, basis, deadline, bases,
+                                         settings.sequential)
                 if box is None or (settings.orthographic and not orthographic_possible(box)):
                     timings['tighten'] += time.perf_counter() - tic
                     return None
@@ -162,10 +164,11 @@ class BranchAndBound:
             over the same box are all valid, so they are intersected."""
             if pool is None:
                 return self.relaxations[0].tighten(box, self.best.objective, self.variables, deadline=deadline,
-                                                   bases=root_bases)
+                                                   bases=root_bases, sequential=settings.sequential)
             shares = [self.variables[k::len(self.relaxations)] for k in range(len(self.relaxations))]
             results = list(pool.map(lambda k: self.relaxations[k].tighten(
-                box, self.best.objective, shares[k], deadline=deadline, bases=root_bases), range(len(shares))))
+                box, self.best.objective, shares[k], deadline=deadline, bases=root_bases,
+                sequential=settings.sequential), range(len(shares))))
             if any(result is None for result in results):
                 return None
             merged = box.copy()
