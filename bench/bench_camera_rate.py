@@ -1,13 +1,16 @@
 """Issue 8: certified estimates at camera rate. Each fast path against the slow reference,
 measured in the same run, as medians and speed-up ratios.
 
-- Shape* certified, Sec. 7.1 protocol (N = 100), K = 5, 10, 20: the default solver (Stiefel
-  relaxation, SCS workspace re-used, staged accuracy) with and without a warm start from a local
-  candidate, against the textbook cvxpy formulation of Prop. 9 with SCS (and with Clarabel at
-  K = 5 in the full run). Targets: 20 ms, 60 ms, 500 ms.
+- Shape* certified, Sec. 7.1 protocol (N = 100), K = 5, 10, 20: the default solver (an Altern
+  candidate certified by the dual certificate search of dual_certificate.py, SCS only when that
+  fails), the SCS path alone (Stiefel relaxation, SCS workspace re-used, staged accuracy;
+  certify_candidates=False), against the textbook cvxpy formulation of Prop. 9 with SCS (and
+  with Clarabel at K = 5 in the full run), the reference of the speed-up ratios.
+  Targets: 20 ms, 60 ms, 500 ms.
 - Shape# at 70 % outliers with its certified final estimate, K = 5, N = 100, and on the shipped
-  car model: the default (local inner solver, one certification at the end) against the
-  paper's path (Shape* at every GNC iteration). Targets: 50 ms and 100 ms.
+  car model: the default (local first solve, one LM step per GNC iteration, the final estimate
+  certified by the dual certificate search) against the paper's path (Shape* with SCS at every
+  GNC iteration, the reference). Targets: 50 ms and 100 ms.
 
     PYTHONPATH=. .venv/bin/python bench/bench_camera_rate.py [--quick]
 
@@ -58,16 +61,12 @@ def bench_shape_star(num_shapes: int, trials: int, clarabel: bool) -> dict:
     problems = [ShapeProblem.create(sec71_problem(num_shapes, rng, basis=basis).keypoints, basis)
                 for _ in range(trials + 1)]
     rows = {}
-    fast = ShapeStar(basis)
-    fast.solve_problem(problems[0])                                # builds the SCS workspaces
-    records = [clocked(fast.solve_problem, p) for p in problems[1:]]
-    rows['default'] = _summarize(records)
-    warm = ShapeStar(basis)
-    warm.solve_problem(problems[0])
-
-    def with_guess(problem):
-        return warm.solve_problem(problem, initial_guess=local_guess(problem))
-    rows['default + local warm start'] = _summarize([clocked(with_guess, p) for p in problems[1:]])
+    for label, options in (('default (certified local candidate, SCS fallback)', {}),
+                           ('SCS path (certify_candidates=False)', dict(certify_candidates=False))):
+        solver = ShapeStar(basis, **options)
+        solver.solve_problem(problems[0])                             # builds the solver's data
+        records = [clocked(solver.solve_problem, p) for p in problems[1:]]
+        rows[label] = _summarize(records)
     references = [('textbook cvxpy + SCS', 'SCS', dict(eps_abs=1e-8, eps_rel=1e-8, max_iters=100000))]
     if clarabel:
         references.append(('textbook cvxpy + Clarabel', 'CLARABEL', {}))
@@ -85,7 +84,10 @@ def bench_shape_star(num_shapes: int, trials: int, clarabel: bool) -> dict:
 
 def _summarize(records) -> dict:
     return {'wall_s': median([r[1] for r in records]), 'cpu_s': median([r[2] for r in records]),
+            'cpu_p90_s': float(np.percentile([r[2] for r in records], 90)),
             'certified_rate': float(np.mean([r[0].certificate.certified for r in records])),
+            'dual_certificate_rate': float(np.mean([r[0].certificate.solver_status.startswith('dual certificate')
+                                                    for r in records])),
             'trials': len(records)}
 
 
@@ -113,10 +115,11 @@ def bench_shape_sharp(trials: int, reference_trials: int) -> dict:
         limits = dict(time_limit_s=CAR_SDP_TIME_LIMIT_S) if label == 'car model' else {}
         fast = ShapeSharp(basis, noise_bound=noise_bound, **limits)
         fast.solve_problem(problems[0])
-        rows = {'default (local inner, certified at the end)':
+        rows = {'default (local GNC, certified at the end)':
                 _summarize([clocked(fast.solve_problem, p) for p in problems])}
-        paper = ShapeSharp(basis, noise_bound=noise_bound, inner_solver='shape_star', **limits)
-        rows['paper (Shape* at every iteration)'] = _summarize(
+        paper = ShapeSharp(basis, noise_bound=noise_bound, inner_solver='shape_star', certify_candidates=False,
+                           **limits)
+        rows['paper (Shape* with SCS at every iteration)'] = _summarize(
             [clocked(paper.solve_problem, p) for p in problems[:reference_trials]])
         results[label] = rows
     return results
@@ -145,7 +148,7 @@ def main(argv=None) -> int:
     sharp = bench_shape_sharp(trials, reference_trials=1 if args.quick else 2)
     for label, rows in sharp.items():
         target = SHAPE_SHARP_TARGETS_S[label]
-        reference = rows['paper (Shape* at every iteration)']
+        reference = rows['paper (Shape* with SCS at every iteration)']
         for name, row in rows.items():
             row['speedup_vs_paper_cpu'] = reference['cpu_s'] / row['cpu_s']
             row['target_s'] = target if name.startswith('default') else None

@@ -100,7 +100,7 @@ class CandidateCertifier:
                              shape=(offset, self.num_duals))
 
     # ------------------------------------------------------------------ the search
-    def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 60,
+    def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 30,
                 margin: float = 0.0) -> CandidateCertificate:
         """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
         <= ACTIVE_COEFFICIENT are taken as c_k = 0). ``margin`` asks the face spectra to exceed it."""

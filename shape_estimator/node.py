@@ -76,6 +76,9 @@ PARAMETERS = {
     'certify_time_limit_s': _floating('Time budget of each SDP solve of Shape* / Shape# (SCS); an estimate '
                                       'whose certificate is not reached in time is published as WARN. 0 = none.',
                                       0.0, 3600.0, 1.0),
+    'sdp_fallback': _plain('Solve the SDP (SCS, within certify_time_limit_s) when the dual certificate search '
+                           'does not certify the estimate. false: publish it uncertified (WARN) at once, for '
+                           'bounded latency.', False),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
@@ -98,7 +101,7 @@ PARAMETERS = {
                                      0.0, 60.0, 0.0),
 }
 # Parameters that shape the pipeline (a change rebuilds it, re-using what it can).
-PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certify_time_limit_s',
+PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certify_time_limit_s', 'sdp_fallback',
                        'score_threshold', 'score_to_weight',
                        'min_visible_keypoints', 'coefficient_output', 'max_pixel_coordinate')
 

@@ -73,6 +73,7 @@ class PipelineConfig:
     alpha: float = 0.0                   # lasso weight of eq. (11)
     gap_tolerance: float = 1e-3          # relative gap eq. (24) that counts as certified
     certify_time_limit_s: float = 0.0    # SCS time budget per SDP solve (certifiable solvers); 0 = none
+    sdp_fallback: bool = True            # solve the SDP when the dual certificate search does not certify
     score_threshold: float = 0.0         # keypoints with score <= threshold get weight 0
     score_to_weight: str = 'binary'      # a key of SCORE_TO_WEIGHT
     min_visible_keypoints: int = 0       # 0: the least that determines the unknowns
@@ -116,6 +117,7 @@ class PipelineConfig:
             arguments['gap_tolerance'] = self.gap_tolerance
             if self.certify_time_limit_s > 0:
                 arguments['time_limit_s'] = self.certify_time_limit_s
+            arguments['sdp_fallback'] = bool(self.sdp_fallback)
         arguments.update(dict(self.solver_options))
         return arguments
 

@@ -66,7 +66,9 @@ class ShapeStar:
     moment_relaxation), ``certify_candidates`` (first try to certify a local candidate, the
     caller's initial guess or an Altern + LM solution, by a dual certificate search, see
     dual_certificate.py; SCS runs only when that does not certify. The bound is valid either
-    way; the search only decides how fast it is found).
+    way; the search only decides how fast it is found), ``sdp_fallback`` (False: when the
+    search does not certify, return the candidate with the search's valid bound, not
+    certified, instead of solving the SDP: bounded latency for live streams).
     """
 
     name = 'shape_star'
@@ -75,7 +77,7 @@ class ShapeStar:
                  gap_tolerance: float = 1e-3, eps: float = 1e-8, refine_eps: float = 1e-10,
                  max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
                  max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel',
-                 certify_candidates: bool = True):
+                 certify_candidates: bool = True, sdp_fallback: bool = True):
         self.basis = validate_basis(basis)
         self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
@@ -96,6 +98,7 @@ class ShapeStar:
         self.polish = polish
         self.relaxation = moment_relaxation(self.basis.shape[0], relaxation)
         self.certifier = candidate_certifier(self.basis.shape[0], relaxation) if certify_candidates else None
+        self.sdp_fallback = bool(sdp_fallback) or not certify_candidates
         common = dict(eps_infeas=1e-12, max_iters=int(max_iters), verbose=False)
         if time_limit_s > 0:
             common['time_limit_secs'] = float(time_limit_s)
@@ -156,10 +159,13 @@ class ShapeStar:
             best = dict(self._candidate(normalized, q, guess_c, guess_r),
                         lower=float('-inf'), status='initial guess', ratio=float('nan'), rank=0)
             if self.certifier is not None and not best['bound_active']:
-                certified = self._certify_candidate(normalized, q, best)
-                if certified is not None:
-                    certified['q'] = q
-                    return certified
+                best = self._certify_candidate(normalized, q, best)
+                if relative_gap(best['value'], best['lower'], reference) <= self.gap_tolerance:
+                    best['q'] = q
+                    return best
+                if not self.sdp_fallback:
+                    best.update(q=q, status=best['status'] + '; not certified, SDP fallback off')
+                    return best
             if self._last_dual is not None:
                 x = relaxation.moment_vector(best['coefficients'], best['rotation'])
                 warm = (x, self._last_dual, relaxation.b - relaxation.A @ x)
@@ -177,22 +183,23 @@ class ShapeStar:
         best['q'] = q
         return best
 
-    def _certify_candidate(self, normalized: NormalizedProblem, q: np.ndarray, candidate: dict):
-        """The candidate with a dual certificate (dual_certificate.py) if one within the gap
-        tolerance is found, else None (and the caller solves the SDP)."""
+    def _certify_candidate(self, normalized: NormalizedProblem, q: np.ndarray, candidate: dict) -> dict:
+        """The candidate with the lower bound of a dual certificate search (dual_certificate.py):
+        within the gap tolerance it certifies the candidate; otherwise it is still a valid bound,
+        which the SDP's may improve."""
         coefficients = np.where(candidate['coefficients'] <= ACTIVE_COEFFICIENT, 0.0, candidate['coefficients'])
         value = normalized.objective(candidate['rotation'], coefficients)
+        candidate = dict(candidate, coefficients=coefficients, value=value)
         if relative_gap(value, 0.0, float(q[0])) <= self.gap_tolerance:
             # An exact fit: the trivial bound 0 (see _estimate) certifies it, no search needed.
-            return dict(candidate, coefficients=coefficients, value=value, lower=0.0,
-                        status='exact fit of a local candidate', ratio=float('inf'), rank=1)
+            return dict(candidate, lower=0.0, status='exact fit of a local candidate', ratio=float('inf'), rank=1)
         found = self.certifier.certify(q, coefficients, candidate['rotation'])
-        if relative_gap(value, found.lower_bound, float(q[0])) > self.gap_tolerance:
-            return None
-        # The moment vector of the candidate is optimal for the relaxation: rank one.
-        return dict(candidate, coefficients=coefficients, value=value, lower=found.lower_bound,
-                    status=f'dual certificate of a local candidate ({found.evaluations} spectra)',
-                    ratio=float('inf'), rank=1)
+        if not found.found:
+            return dict(candidate, lower=found.lower_bound, status='dual certificate search stalled',
+                        ratio=float('nan'), rank=0)
+        # The candidate's moment vector is optimal for the relaxation: a rank-one solution.
+        return dict(candidate, lower=found.lower_bound, ratio=float('inf'), rank=1,
+                    status=f'dual certificate of a local candidate ({found.evaluations} spectra)')
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
         """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""
