@@ -17,6 +17,7 @@ import numpy as np
 from .certificate import Certificate
 from .estimate import Estimate
 from .local import altern, refine
+from .rotations import exp_so3
 from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .shape_star import ShapeStar
 from .solvers import estimate_from_normalized
@@ -26,6 +27,7 @@ INNER_SOLVERS = ('local', 'shape_star')
 COLLAPSE_RETRY_BOUND_FACTORS = (10.0, 3.0, 1.0)
 # Altern iterations of the local first solve (LM finishes; more change nothing measurable).
 FIRST_ALTERN_ITERATIONS = 10
+FIRST_GAUSS_NEWTON_STEPS = 10
 
 
 def gnc_weights(residuals_sq: np.ndarray, noise_bound_sq: float, mu: float) -> np.ndarray:
@@ -51,16 +53,72 @@ def tls_objective(residuals_sq: np.ndarray, noise_bound_sq: float, prior: np.nda
     return float(np.sum(np.where(prior > 0, np.minimum(residuals_sq, noise_bound_sq), 0.0)))
 
 
+def gauss_newton_step(problem: ShapeProblem, rotation, coefficients, steps: int = 1):
+    """Damped Gauss-Newton steps on eq. (11) (translation eliminated by eq. (15)) over
+    (R, c >= 0), R <- exp([omega]_x) R: the warm-started inner solve of Shape#. One fused
+    pass per step, in the caller's units, with Marquardt scaling; coefficients at 0 whose
+    gradient pushes them out stay at 0. Never increases the objective."""
+    w, z, D, Pi = problem.weights, problem.keypoints, problem.basis, problem.projection
+    K, N = D.shape[:2]
+    flat_basis = D.reshape(K, 3 * N)
+    share = w / w.sum()
+    sqrt_w = np.sqrt(w)
+    R, c = np.asarray(rotation, float), np.asarray(coefficients, float)
+
+    def residuals(R, c):
+        e = z - (c @ flat_basis).reshape(N, 3) @ (Pi @ R).T
+        return e - share @ e                                            # eq. (15): optimal t removed
+
+    def objective(e, c):
+        return float(w @ np.einsum('ij,ij->i', e, e) + problem.alpha * np.sum(c))   # c >= 0
+
+    e = residuals(R, c)
+    value = objective(e, c)
+    damping = 1e-4
+    for _ in range(steps):
+        rotated = (c @ flat_basis).reshape(N, 3) @ R.T                  # (N, 3): R S_i
+        # de_i/d omega = Pi [R S_i]_x ; de_i/dc_k = -Pi R D_ki ; both centred like e.
+        jac = np.zeros((N, 2, 3 + K))
+        jac[:, 0, 1], jac[:, 0, 2] = -Pi[0, 0] * rotated[:, 2], Pi[0, 0] * rotated[:, 1]
+        jac[:, 1, 0], jac[:, 1, 2] = Pi[1, 1] * rotated[:, 2], -Pi[1, 1] * rotated[:, 0]
+        jac[:, :, 3:] = -(D @ (Pi @ R).T).transpose(1, 2, 0)
+        flat = jac.reshape(N, -1)
+        flat = (flat - share @ flat) * sqrt_w[:, None]
+        jac = flat.reshape(2 * N, 3 + K)
+        gram = jac.T @ jac
+        gradient = jac.T @ (e * sqrt_w[:, None]).ravel()
+        gradient[3:] += problem.alpha / 2.0
+        free = np.ones(3 + K, dtype=bool)
+        free[3:] = (c > 0) | (gradient[3:] < 0)
+        reduced_gram, reduced_gradient = gram[free][:, free], gradient[free]
+        scaling = np.diag(reduced_gram) + 1e-300
+        for _ in range(8):
+            step = np.zeros(3 + K)
+            step[free] = np.linalg.solve(reduced_gram + damping * np.diag(scaling), -reduced_gradient)
+            R_new = exp_so3(step[:3]) @ R
+            c_new = np.maximum(c + step[3:], 0.0)
+            e_new = residuals(R_new, c_new)
+            value_new = objective(e_new, c_new)
+            if value_new <= value:
+                R, c, e, value = R_new, c_new, e_new, value_new
+                damping = max(damping / 10.0, 1e-12)
+                break
+            damping *= 10.0
+        else:
+            break
+    return R, c
+
+
 class ShapeSharp:
     """Shape# (Algorithm 1): GNC-TLS around a weighted least squares solver, then Shape* on
     the final weights, whose certificate is the one reported.
 
     noise_bound: cbar of eq. (27), the largest inlier residual, in pixels.
-    inner_solver: 'local' (default: Levenberg-Marquardt warm-started from the previous iterate,
-    ``inner_iterations`` steps per GNC iteration; weights change a little per iteration, so
-    one step tracks the minimizer) or 'shape_star' (a Shape* solve at every iteration, as in
+    inner_solver: 'local' (default: damped Gauss-Newton warm-started from the previous iterate,
+    gauss_newton_step, ``inner_iterations`` steps per GNC iteration; the weights change a
+    little per iteration, so one step tracks the minimizer) or 'shape_star' (a Shape* solve at every iteration, as in
     the paper; slower). first_solver: the first iteration (all weights 1) with 'local'
-    (Altern from the mean shape + LM; default) or 'shape_star' (a global solve). Measured at
+    (Altern from the mean shape + Gauss-Newton; default) or 'shape_star' (a global solve). Measured at
     70 % outliers, K = 5 (20 trials): both reach the truth equally often (19 and 18 of 20),
     the local start in a third of the time (bench/bench_camera_rate.py).
     mu_growth (1.4) and the initial mu follow the authors' GNC settings: mu_0 makes the
@@ -120,13 +178,11 @@ class ShapeSharp:
         elif previous is None:   # Altern from the mean shape, then LM
             normalized = NormalizedProblem.from_problem(weighted)
             coarse = altern(normalized, max_iterations=FIRST_ALTERN_ITERATIONS)
-            local = refine(normalized, coarse.coefficients, coarse.rotation, max_iterations=30)
-            rotation, coefficients = local.rotation, normalized.to_caller_coefficients(local.coefficients)
+            rotation, coefficients = gauss_newton_step(weighted, coarse.rotation,
+                                                       normalized.to_caller_coefficients(coarse.coefficients),
+                                                       FIRST_GAUSS_NEWTON_STEPS)
         else:
-            normalized = NormalizedProblem.from_problem(weighted)
-            start_c = normalized.to_normalized_coefficients(previous[1])
-            local = refine(normalized, start_c, previous[0], upper=np.inf, max_iterations=self.inner_iterations)
-            rotation, coefficients = local.rotation, normalized.to_caller_coefficients(local.coefficients)
+            rotation, coefficients = gauss_newton_step(weighted, previous[0], previous[1], self.inner_iterations)
         translation = weighted.optimal_translation(rotation, coefficients)
         residuals_sq = np.sum(problem.residuals(rotation, translation, coefficients) ** 2, axis=1)
         return rotation, coefficients, residuals_sq

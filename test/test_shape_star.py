@@ -165,22 +165,32 @@ def _assert_sound(estimate, problem, label, truth=None, starts=30):
     return best
 
 
+def _assert_scs_stopped_early(estimate, label):
+    """certify_candidates=False: the estimate comes from SCS, which hit its budget."""
+    status = estimate.certificate.solver_status
+    assert not status.startswith(('dual certificate', 'exact fit')), (label, status)
+    assert 'reached' in status or 'inaccurate' in status, (label, status)
+
+
 @pytest.mark.parametrize('max_iters', [5, 20, 50])
 def test_lower_bound_is_valid_when_scs_stops_early(max_iters):
     rng = np.random.default_rng(7200 + max_iters)
     for trial in range(2):
         synthetic = sec71_problem(5, rng)
         problem = _caller_problem(synthetic.keypoints, synthetic.basis)
-        estimate = ShapeStar(synthetic.basis, max_iters=max_iters).solve(synthetic.keypoints)
-        _assert_sound(estimate, problem, f'max_iters={max_iters} trial {trial}',
-                      truth=_truth_objective(problem, synthetic))
+        # SCS only: the dual-certificate fast path would certify these before SCS runs.
+        estimate = ShapeStar(synthetic.basis, max_iters=max_iters, certify_candidates=False).solve(synthetic.keypoints)
+        label = f'max_iters={max_iters} trial {trial}'
+        _assert_scs_stopped_early(estimate, label)
+        _assert_sound(estimate, problem, label, truth=_truth_objective(problem, synthetic))
 
 
 def test_lower_bound_is_valid_under_a_time_limit():
     rng = np.random.default_rng(7250)
     synthetic = sec71_problem(10, rng)
     problem = _caller_problem(synthetic.keypoints, synthetic.basis)
-    estimate = ShapeStar(synthetic.basis, time_limit_s=0.02).solve(synthetic.keypoints)
+    estimate = ShapeStar(synthetic.basis, time_limit_s=0.02, certify_candidates=False).solve(synthetic.keypoints)
+    _assert_scs_stopped_early(estimate, 'time_limit_s=0.02')
     _assert_sound(estimate, problem, 'time_limit_s=0.02', truth=_truth_objective(problem, synthetic))
 
 
@@ -241,8 +251,9 @@ HARD_CASES = [
 ]
 
 
+@pytest.mark.parametrize('certify_candidates', [True, False], ids=['fast path', 'scs only'])
 @pytest.mark.parametrize('name, setup', HARD_CASES, ids=[case[0] for case in HARD_CASES])
-def test_certificate_is_sound_where_the_relaxation_may_not_be_tight(name, setup):
+def test_certificate_is_sound_where_the_relaxation_may_not_be_tight(name, setup, certify_candidates):
     rng = np.random.default_rng([7400, zlib.crc32(name.encode())])
     for trial, num_shapes in enumerate((3, 5)):
         basis = rng.normal(size=(num_shapes, setup.get('num_keypoints', 100), 3))
@@ -256,8 +267,11 @@ def test_certificate_is_sound_where_the_relaxation_may_not_be_tight(name, setup)
         if setup.get('pure_noise'):
             keypoints = rng.normal(size=keypoints.shape)
         problem = _caller_problem(keypoints, basis)
-        estimate = ShapeStar(basis).solve(keypoints)
-        _assert_sound(estimate, problem, f'{name} K={num_shapes}', starts=40)
+        estimate = ShapeStar(basis, certify_candidates=certify_candidates).solve(keypoints)
+        if not certify_candidates:
+            assert not estimate.certificate.solver_status.startswith(('dual certificate', 'exact fit'))
+        _assert_sound(estimate, problem, f'{name} K={num_shapes} certify_candidates={certify_candidates}',
+                      starts=40)
 
 
 # ---------------------------------------------------------------------------- weights and scales

@@ -524,8 +524,9 @@ class McCormickRelaxation:
         P = sp.diags(self.quadratic if quadratic else np.zeros(self.num_vars)).tocsc()
         settings = clarabel.DefaultSettings()
         settings.verbose = False
-        settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
-        settings.tol_feas = 1e-10
+        tol = float(os.environ.get('BB_TOL', '1e-10'))
+        settings.tol_gap_abs = settings.tol_gap_rel = tol
+        settings.tol_feas = tol
         settings.max_iter = 200
         solution = clarabel.DefaultSolver(sp.triu(P).tocsc(), cost, A, b, cones, settings).solve()
         self.solves += 1
@@ -619,6 +620,7 @@ class McCormickRelaxation:
                 if sequential:
                     after = tightened.camera_width.sum() + (tightened.alpha_hi - tightened.alpha_lo).sum()
                     width = (highs_[position] - lows[position])
+                    if os.environ.get('BB_LOG'): print('LP', variable, sign, round((before - after) / max(width, 1e-300), 3), self.iterations, flush=True)
                     if before - after > 1e-2 * width:
                         # Gauss-Seidel: the next LPs see the tighter envelopes (still a valid
                         # relaxation of the points of ``box`` with objective <= cutoff)

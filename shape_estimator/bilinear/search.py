@@ -43,6 +43,7 @@ class SearchSettings:
     tighten_every: int = 1          # ... at nodes whose depth is a multiple of this
     tighten_camera: bool = True     # ... of the camera entries too (else only alpha) below the root
     root_tighten_rounds: int = 4
+    root_camera_rounds: int = 0     # rounds over the camera entries only, before those
     root_shrink: float = 0.9        # ... stopped once a round keeps more than this fraction of the widths
     sequential: bool = False        # Gauss-Seidel tightening: each new bound enters the next LPs
     workers: int = 2                # threads: the two children of a box are bounded in parallel
@@ -159,13 +160,13 @@ class BranchAndBound:
 
         pool = ThreadPoolExecutor(len(self.relaxations)) if len(self.relaxations) > 1 else None
 
-        def tighten_root(box: Box):
+        def tighten_root(box: Box, variables):
             """One round over all variables, split between the workers; the bounds they prove
             over the same box are all valid, so they are intersected."""
             if pool is None:
-                return self.relaxations[0].tighten(box, self.best.objective, self.variables, deadline=deadline,
+                return self.relaxations[0].tighten(box, self.best.objective, variables, deadline=deadline,
                                                    bases=root_bases, sequential=settings.sequential)
-            shares = [self.variables[k::len(self.relaxations)] for k in range(len(self.relaxations))]
+            shares = [variables[k::len(self.relaxations)] for k in range(len(self.relaxations))]
             results = list(pool.map(lambda k: self.relaxations[k].tighten(
                 box, self.best.objective, shares[k], deadline=deadline, bases=root_bases,
                 sequential=settings.sequential), range(len(shares))))
@@ -179,24 +180,34 @@ class BranchAndBound:
                 merged.alpha_hi = np.minimum(merged.alpha_hi, result.alpha_hi)
             return None if merged.is_empty() else merged
 
-        # root: a few rounds of tightening shrink the data box before any branching
+        # root: rounds of tightening shrink the data box before any branching; after each round
+        # the box is bounded (one relaxation), and the rounds stop once that closes the gap
         root_box = box
         root_bases = {}
+        root = None
         tic = time.perf_counter()
         if settings.tighten:
-            for _ in range(max(settings.root_tighten_rounds, 1)):
+            for round_ in range(max(settings.root_tighten_rounds, 1) + settings.root_camera_rounds):
                 before = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
-                tightened = tighten_root(root_box)
+                camera_only = round_ < settings.root_camera_rounds
+                tightened = tighten_root(root_box, self.variables[:6] if camera_only else self.variables)
                 if tightened is None:
                     root_box = None
                     break
                 root_box = tightened
                 after = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
+                if camera_only:
+                    continue
+                timings['tighten'] += time.perf_counter() - tic
+                root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases)
+                tic = time.perf_counter()
+                if root is None or gap(root.bound) <= settings.epsilon:
+                    break
                 if after > settings.root_shrink * before or time.perf_counter() > deadline:
                     break
         timings['tighten'] += time.perf_counter() - tic
-        # the root box is tightened already: bound it without another pass
-        root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases) if root_box is not None else None
+        if root_box is not None and root is None and not settings.tighten:
+            root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases)
         nodes = 1
         heap = [root] if root is not None else []
         lower = heap[0].bound if heap else self.best.objective
