@@ -257,7 +257,7 @@ def test_a_perturbed_candidate_gets_a_valid_bound():
     'certified (not stationary, or c_k = 1 on the box). The face equations {A^T d = -q, F d = 0} '
     'are then inconsistent, the ridge on the face Gram matrix makes the projection silently '
     'inexact (Y_M u != 0, -b.d != f(x*)), and found only checks the spectra restricted to the '
-    'complement of u. lower_bound stays valid (far below); Shape*'"'"'s certified flag uses the bound.'))
+    'complement of u. lower_bound stays valid (far below); the certified flag of Shape* uses the bound.'))
 def test_found_means_certified():
     rng, normalized, q, rotation, coefficients, optimum = _global_candidate(9400)
     certifier = candidate_certifier(5)
