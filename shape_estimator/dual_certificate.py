@@ -40,6 +40,10 @@ from .relaxation import MomentRelaxation
 # A coefficient at or below this (normalized units, box [0, 1]) is treated as the active
 # constraint c_k = 0: its localizing multiplier is left free. Callers snap such entries to 0.
 ACTIVE_COEFFICIENT = 1e-9
+# The search stops when, after STALL_CHECK_AFTER spectra, the penalty is still above
+# STALL_RATIO times its first value (see certify).
+STALL_CHECK_AFTER = 15
+STALL_RATIO = 1e-8
 
 
 @dataclass(frozen=True)
@@ -139,6 +143,7 @@ class CandidateCertifier:
         free = ~constrained
         evaluations = 0
         found = {}
+        first_total = {}
 
         class Feasible(Exception):
             pass
@@ -182,7 +187,11 @@ class CandidateCertifier:
                 negative = np.minimum(spectra - margin, 0.0)
                 total += float(np.sum(negative ** 2))
                 derivatives.append((bases * (2.0 * negative)[:, None, :]) @ np.swapaxes(bases, 1, 2))
-            if smallest >= margin or evaluations >= max_evaluations:
+            first_total.setdefault('value', total)
+            # A certifiable candidate's penalty falls superlinearly (to 0 within about 10
+            # spectra here); an ill-conditioned or non-optimal one creeps: give up early.
+            stalled = evaluations >= STALL_CHECK_AFTER and total > STALL_RATIO * first_total['value']
+            if smallest >= margin or evaluations >= max_evaluations or stalled:
                 found.update(d=d, feasible=smallest >= margin)
                 raise Feasible
             gradient[self._moment.start:self._moment.stop] = self._moment.pack(derivatives[0])[0]

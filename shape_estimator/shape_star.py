@@ -158,6 +158,9 @@ class ShapeStar:
             # The guess is a feasible point too: when SCS stops early its rounding can be worse.
             best = dict(self._candidate(normalized, q, guess_c, guess_r),
                         lower=float('-inf'), status='initial guess', ratio=float('nan'), rank=0)
+            if self.certifier is not None and best['bound_active'] and not self.sdp_fallback:
+                best.update(q=q, status='candidate touches the coefficient box; SDP fallback off')
+                return best      # solve_problem expands the box and tries again
             if self.certifier is not None and not best['bound_active']:
                 best = self._certify_candidate(normalized, q, best)
                 if relative_gap(best['value'], best['lower'], reference) <= self.gap_tolerance:
