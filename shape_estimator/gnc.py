@@ -16,7 +16,7 @@ import numpy as np
 
 from .certificate import Certificate
 from .estimate import Estimate
-from .local import altern, refine
+from .local import altern
 from .rotations import exp_so3
 from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .shape_star import ShapeStar
