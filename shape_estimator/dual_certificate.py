@@ -44,6 +44,10 @@ ACTIVE_COEFFICIENT = 1e-9
 # STALL_RATIO times its first value (see certify).
 STALL_CHECK_AFTER = 15
 STALL_RATIO = 1e-8
+# found: the valid bound is within FOUND_GAP of the objective, relative to
+# max(|objective|, FOUND_FLOOR * q_0) as in certificate.relative_gap.
+FOUND_GAP = 1e-4
+FOUND_FLOOR = 1e-6
 
 
 @dataclass(frozen=True)
@@ -52,7 +56,7 @@ class CandidateCertificate:
     objective: float          # q . m(x*), the candidate's objective
     dual: np.ndarray          # the SCS-form dual vector d found
     evaluations: int          # spectra computed by the search
-    found: bool               # the face-restricted blocks became positive semidefinite
+    found: bool               # the face spectra became PSD and lower_bound reaches the objective (FOUND_GAP)
     seconds: float
 
 
@@ -209,9 +213,14 @@ class CandidateCertifier:
         except Feasible:
             pass
         d = found['d']
-        return CandidateCertificate(lower_bound=relaxation.valid_lower_bound(q, d), objective=objective, dual=d,
-                                    evaluations=evaluations, found=bool(found['feasible']),
-                                    seconds=time.perf_counter() - tic)
+        lower = relaxation.valid_lower_bound(q, d)
+        # PSD face spectra alone prove nothing when the face equations were inconsistent (a
+        # candidate that is not a KKT point: the ridge above then makes the projection inexact);
+        # found means the valid bound itself reaches the candidate's objective.
+        scale = max(abs(objective), FOUND_FLOOR * abs(float(q[0])), 1e-300)
+        reached = (objective - lower) / scale <= FOUND_GAP
+        return CandidateCertificate(lower_bound=lower, objective=objective, dual=d, evaluations=evaluations,
+                                    found=bool(found['feasible'] and reached), seconds=time.perf_counter() - tic)
 
 
 class _BlockLayout:

@@ -197,9 +197,9 @@ class ShapeStar:
             # An exact fit: the trivial bound 0 (see _estimate) certifies it, no search needed.
             return dict(candidate, lower=0.0, status='exact fit of a local candidate', ratio=float('inf'), rank=1)
         found = self.certifier.certify(q, coefficients, candidate['rotation'])
-        if not found.found:
-            return dict(candidate, lower=found.lower_bound, status='dual certificate search stalled',
-                        ratio=float('nan'), rank=0)
+        if not found.found or relative_gap(value, found.lower_bound, float(q[0])) > self.gap_tolerance:
+            return dict(candidate, lower=found.lower_bound, ratio=float('nan'), rank=0,
+                        status=f'no dual certificate found for the local candidate ({found.evaluations} spectra)')
         # The candidate's moment vector is optimal for the relaxation: a rank-one solution.
         return dict(candidate, lower=found.lower_bound, ratio=float('inf'), rank=1,
                     status=f'dual certificate of a local candidate ({found.evaluations} spectra)')

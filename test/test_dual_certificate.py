@@ -252,12 +252,6 @@ def test_a_perturbed_candidate_gets_a_valid_bound():
         assert result.lower_bound <= optimum * (1 + 1e-9), (label, result.lower_bound, optimum)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'BUG dual_certificate.CandidateCertifier.certify: found=True for candidates that cannot be '
-    'certified (not stationary, or c_k = 1 on the box). The face equations {A^T d = -q, F d = 0} '
-    'are then inconsistent, the ridge on the face Gram matrix makes the projection silently '
-    'inexact (Y_M u != 0, -b.d != f(x*)), and found only checks the spectra restricted to the '
-    'complement of u. lower_bound stays valid (far below); the certified flag of Shape* uses the bound.'))
 def test_found_means_certified():
     rng, normalized, q, rotation, coefficients, optimum = _global_candidate(9400)
     certifier = candidate_certifier(5)
@@ -351,10 +345,6 @@ def test_without_sdp_fallback_a_wrong_candidate_is_not_certified():
     assert estimate.certificate.lower_bound <= optimum.objective * (1 + 1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'BUG (consequence of found=True on uncertifiable candidates, see test_found_means_certified): '
-    'ShapeStar._certify_candidate trusts found and reports rank=1, eig_ratio=inf and solver_status '
-    '"dual certificate of a local candidate" for a non-certified estimate (sdp_fallback=False).'))
 def test_without_sdp_fallback_the_metadata_does_not_claim_a_certificate():
     _, estimate = _wrong_guess_without_fallback()
     cert = estimate.certificate
