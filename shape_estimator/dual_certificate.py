@@ -206,10 +206,8 @@ class CandidateCertifier:
             return total, project(gradient)
 
         try:
-            result = scipy.optimize.minimize(penalty, np.zeros_like(d0), jac=True, method='L-BFGS-B',
-                                             options=dict(maxiter=max_evaluations, maxfun=max_evaluations,
-                                                          gtol=0.0, ftol=0.0))
-            found.update(d=d0 + result.x, feasible=False)   # L-BFGS stopped first
+            point = _lbfgs(penalty, np.zeros_like(d0), max_evaluations)
+            found.update(d=d0 + point, feasible=False)   # the line search failed first
         except Feasible:
             pass
         d = found['d']
@@ -270,3 +268,50 @@ def _block_diagonal_inverse(matrix: sp.csr_matrix) -> sp.csr_matrix:
         cols.append(np.tile(members, len(members)))
         vals.append(inverse.ravel())
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=matrix.shape)
+
+
+def _lbfgs(function, x, max_evaluations: int, memory: int = 8):
+    """Minimize a C^1 function by L-BFGS (two-loop recursion) with Armijo backtracking from
+    the unit step; returns the last point when the line search fails. The caller stops it
+    (by an exception from ``function``) once a point is good enough or after
+    ``max_evaluations`` calls. Small and free of scipy's per-call set-up, which costs as much
+    as a few spectra at K = 5."""
+    value, gradient = function(x)
+    steps, changes = [], []
+    for _ in range(max_evaluations):
+        direction = -gradient
+        alphas = []
+        for s, y in reversed(list(zip(steps, changes))):
+            alpha = (s @ direction) / (y @ s)
+            alphas.append(alpha)
+            direction = direction - alpha * y
+        if steps:
+            s, y = steps[-1], changes[-1]
+            direction = direction * ((s @ y) / (y @ y))
+        else:   # first step: scaled steepest descent, as L-BFGS-B starts
+            direction = direction / max(np.linalg.norm(direction), 1e-300)
+        for (s, y), alpha in zip(zip(steps, changes), reversed(alphas)):
+            beta = (y @ direction) / (y @ s)
+            direction = direction + (alpha - beta) * s
+        slope = gradient @ direction
+        if slope >= 0:   # not a descent direction: restart from steepest descent
+            steps, changes = [], []
+            direction, slope = -gradient, -(gradient @ gradient)
+        step = 1.0
+        while True:
+            candidate = x + step * direction
+            new_value, new_gradient = function(candidate)
+            if new_value <= value + 1e-4 * step * slope:
+                break
+            step *= 0.25
+            if step < 1e-10:
+                return x
+        s, y = candidate - x, new_gradient - gradient
+        if s @ y > 1e-16 * (s @ s):
+            steps.append(s)
+            changes.append(y)
+            if len(steps) > memory:
+                steps.pop(0)
+                changes.pop(0)
+        x, value, gradient = candidate, new_value, new_gradient
+    return x

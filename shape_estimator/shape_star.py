@@ -27,6 +27,8 @@ from .relaxation import MomentRelaxation
 BOUND_CONTACT = 1e-4
 # The local look beyond the box runs when some coefficient exceeds this fraction of the box.
 OUTSIDE_CHECK_FROM = 0.9
+# Altern iterations of the local candidate (the LM polish of _candidate converges it).
+CANDIDATE_ALTERN_ITERATIONS = 5
 
 
 RELAXATIONS = ('stiefel', 'reduced', 'full')
@@ -152,7 +154,7 @@ class ShapeStar:
             guess_c = np.clip(normalized.to_normalized_coefficients(initial_guess[1]), 0.0, 1.0)
             guess_r = initial_guess[0]
         elif self.certifier is not None:
-            local = altern(normalized, upper=1.0, max_iterations=50)
+            local = altern(normalized, upper=1.0, max_iterations=CANDIDATE_ALTERN_ITERATIONS)
             guess_c, guess_r = local.coefficients, local.rotation
         if initial_guess is not None or self.certifier is not None:
             # The guess is a feasible point too: when SCS stops early its rounding can be worse.
