@@ -49,13 +49,15 @@ def _plan(quick: bool) -> dict:
             time_points=dict(m=5, values=[30, 60], trials=2, time_limit=60.0),
             target=dict(m=20, n=100, noise=0.5, trials=1, time_limit=120.0),
         )
+    # full run: fewer trials and values than the paper's 50 (the whole run must finish in about
+    # 20 minutes on a shared 2-core machine); the JSON records the plan
     return dict(
-        errors_noise=dict(m=20, n=100, values=[0.1, 0.25, 0.5, 0.75, 1.0], trials=5, time_limit=20.0),
-        errors_outliers=dict(m=20, n=100, values=[0.0, 0.1, 0.2, 0.3], trials=5, time_limit=20.0),
-        time_noise=dict(m=10, n=100, values=[0.1, 0.25, 0.5, 0.75, 1.0], trials=3, time_limit=120.0),
-        time_exemplars=dict(n=100, values=[5, 10, 15, 20], trials=3, time_limit=180.0),
-        time_points=dict(m=10, values=[30, 50, 100, 200], trials=3, time_limit=180.0),
-        target=dict(m=20, n=100, noise=0.5, trials=5, time_limit=180.0),
+        errors_noise=dict(m=20, n=100, values=[0.1, 0.25, 0.5, 0.75, 1.0], trials=2, time_limit=15.0),
+        errors_outliers=dict(m=20, n=100, values=[0.0, 0.1, 0.2, 0.3], trials=2, time_limit=15.0),
+        time_noise=dict(m=10, n=100, values=[0.1, 0.5, 1.0], trials=2, time_limit=60.0),
+        time_exemplars=dict(n=100, values=[5, 10, 20], trials=2, time_limit=90.0),
+        time_points=dict(m=10, values=[30, 100, 200], trials=2, time_limit=90.0),
+        target=dict(m=20, n=100, noise=0.5, trials=5, time_limit=120.0),
     )
 
 
@@ -210,11 +212,19 @@ def main(argv=None) -> int:
         else:
             results[name] = time_sweep(name, plan[name], rng, log)
     output = Path(arguments.output)
+
+    def save(plots):
+        write_json(output, dict(machine=machine_info(), quick=arguments.quick, seed=arguments.seed,
+                                note=('2 trials per point in the sweeps (50 in the paper) and 5 at the target, '
+                                      'to finish in about 20 minutes; the machine has 2 cores shared with other '
+                                      'work, so wall-clock times are noisy (CPU times are recorded too)'),
+                                epsilon=1e-3, epsilon_kind='relative gap (upper - lower) / upper',
+                                results=results, plots=[str(p) for p in plots],
+                                total_s=time.perf_counter() - started))
+
+    save([])                      # the numbers survive a plotting failure
     plots = _plot(results, output.parent)
-    write_json(output, dict(machine=machine_info(), quick=arguments.quick, seed=arguments.seed,
-                            epsilon=1e-3, epsilon_kind='relative gap (upper - lower) / upper',
-                            results=results, plots=[str(p) for p in plots],
-                            total_s=time.perf_counter() - started))
+    save(plots)
 
     print()
     for name in ('errors_noise', 'errors_outliers'):
@@ -237,6 +247,7 @@ def main(argv=None) -> int:
         print(f'target m = {spec["m"]}, N = {spec["n"]}, {spec["noise"]} % noise, {norm.upper()}: median '
               f'{entry["median_wall_s"]:.1f} s wall ({entry["median_cpu_s"]:.1f} s CPU), certified '
               f'{entry["certified_rate"]:.0%} -> {"PASS" if entry["passed"] else "FAIL"} (<= {TARGET_S:g} s)')
+    print('(2-core machine shared with other work: wall-clock times are noisy)')
     print(f'wrote {output} and {", ".join(str(p) for p in plots)}')
     return 0
 

@@ -57,10 +57,12 @@ def test_registry_builds_both_norms_with_pipeline_options():
 
 
 # ---------------------------------------------------------------------- relaxation and bounds
+@pytest.mark.parametrize('sequential', [False, True])
 @pytest.mark.parametrize('norm', ['l1', 'l2'])
-def test_relaxation_bounds_and_tightening_keep_the_true_point(norm):
+def test_relaxation_bounds_and_tightening_keep_the_true_point(norm, sequential):
     """For random boxes around the true (camera, alpha) the safe bound never exceeds the true
-    objective, and tightening with that objective as cutoff never removes the true point."""
+    objective, and tightening with that objective as cutoff never removes the true point
+    (Jacobi and Gauss-Seidel tightening)."""
     rng = np.random.default_rng(1)
     for trial in range(3):
         scene = sec61_scene(4, 25, 1.0, rng)
@@ -73,7 +75,7 @@ def test_relaxation_bounds_and_tightening_keep_the_true_point(norm):
             high = camera + width * rng.uniform(0.1, 1.0, size=6)
             box = Box(low, high, np.zeros(4), np.ones(4))
             assert relaxation.lower_bound(box, value * 1.5).bound <= value * (1 + 1e-9)
-            tightened = relaxation.tighten(box, value * (1 + 1e-9), range(10))
+            tightened = relaxation.tighten(box, value * (1 + 1e-9), range(10), sequential=sequential)
             assert tightened is not None
             assert np.all(tightened.camera_lo <= camera + 1e-9) and np.all(camera - 1e-9 <= tightened.camera_hi)
             assert np.all(tightened.alpha_lo <= scene.alpha + 1e-9)
@@ -122,6 +124,30 @@ def test_camera_box_holds_the_good_cameras(norm):
         assert np.all(box.lower <= local.camera) and np.all(local.camera <= box.upper)
 
 
+def test_direction_bounds_are_below_the_exact_distance():
+    """The batched lower bounds of h(v) = dist(0, conv{X_i v}) used for the camera box are
+    below h(v) computed independently (SLSQP over the simplex) and not far from it."""
+    from scipy.optimize import minimize
+    from shape_estimator.bilinear.bounds import _direction_bounds
+    rng = np.random.default_rng(15)
+    scene = sec61_scene(5, 30, 1.0, rng)
+    problem = _problem(scene, 'l2')
+    omega = problem.weights[:, 0]
+    vectors = rng.normal(size=(8, 3))
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    bounds = _direction_bounds(problem, vectors, omega)
+    for v, bound in zip(vectors, bounds):
+        points = problem.exemplars @ v                                   # (m, n)
+        gram = (points * omega) @ points.T
+        m = len(points)
+        result = minimize(lambda a: a @ gram @ a, np.full(m, 1.0 / m), jac=lambda a: 2 * gram @ a,
+                          bounds=[(0, 1)] * m, constraints=[{'type': 'eq', 'fun': lambda a: a.sum() - 1}],
+                          method='SLSQP', options=dict(ftol=1e-14, maxiter=500))
+        exact = np.sqrt(max(result.fun, 0.0))
+        assert bound <= exact * (1 + 1e-6) + 1e-12
+        assert bound >= 0.9 * exact
+
+
 # ---------------------------------------------------------------------- baseline
 def test_svd_baseline_is_exact_without_noise_and_fixes_sign_and_scale():
     scene = sec61_scene(4, 40, 0.0, np.random.default_rng(5))
@@ -155,6 +181,9 @@ def test_certified_global_optimum_on_sec61_data(norm):
     scale = problem.objective_scale
     best_local = _multistart(problem, np.random.default_rng(7))
     assert best_local.objective * scale >= certificate.lower_bound * (1 - 1e-9)
+    # the ground truth is a feasible point too: never below the lower bound
+    truth = problem.caller_objective(scene.camera, scene.alpha, scene.offset)
+    assert truth >= certificate.lower_bound * (1 - 1e-9)
     assert estimate.objective <= best_local.objective * scale * (1 + 1e-6)
     if norm == 'l2':
         fit = linear_regression_svd(scene.keypoints, scene.exemplars)
@@ -186,7 +215,8 @@ def test_l1_is_robust_to_outliers():
         scene = sec61_scene(4, 40, 0.5, rng, outlier_fraction=0.2)
         for norm in ('l1', 'l2'):
             solver = BilinearBnB(scene.exemplars, norm=norm, orthographic=False, time_limit_s=30)
-            solver.solve(scene.keypoints)
+            estimate = solver.solve(scene.keypoints)
+            assert estimate.certificate.certified, estimate.certificate.reason   # global optima compared
             fit = solver.last_fit
             errors = sec61_errors(scene, fit.camera, fit.offset, fit.alpha)
             totals[norm] += [errors['camera'], errors['coefficients'], errors['shape_3d']]
@@ -246,6 +276,27 @@ def test_orthographic_l2_agrees_with_shape_star():
         np.testing.assert_allclose(bnb.coefficients / bnb.coefficients.sum(),
                                    star.coefficients / star.coefficients.sum(), atol=0.02)
         assert bnb.certificate.lower_bound <= star.objective * (1 + 1e-9)
+
+
+def test_orthographic_l1_certified_below_independent_points():
+    """Orthographic L1 on weak-perspective data with outliers: certified, and its lower bound is
+    below the L1 objective of two independent orthographic points: Shape*'s estimate and the
+    ground truth."""
+    scene = sec61_scene(3, 20, 0.5, np.random.default_rng(16), outlier_fraction=0.1, orthographic=True)
+    estimate = BilinearBnB(scene.exemplars, norm='l1', orthographic=True, time_limit_s=60).solve(scene.keypoints)
+    assert estimate.certificate.certified, estimate.certificate.reason
+    rows = estimate.rotation[:2]
+    np.testing.assert_allclose(rows @ rows.T, np.eye(2), atol=1e-9)
+    problem = _problem(scene, 'l1')
+    star = ShapeStar(scene.exemplars).solve(scene.keypoints)
+    scale = star.coefficients.sum()
+    star_camera, star_alpha = scale * star.rotation[:2], star.coefficients / scale
+    star_value = problem.caller_objective(star_camera, star_alpha, problem.caller_offset(star_camera, star_alpha))
+    truth = problem.caller_objective(scene.camera, scene.alpha, scene.offset)
+    lower = estimate.certificate.lower_bound
+    assert lower <= estimate.objective
+    assert lower <= star_value * (1 + 1e-9) and lower <= truth * (1 + 1e-9)
+    assert estimate.objective <= min(star_value, truth) / (1 - EPSILON)   # U - L <= eps U, L <= both
 
 
 def test_orthographic_camera_projection():

@@ -13,8 +13,8 @@ h is bounded below on a grid of directions (cells of the faces x = 1, y = 1, z =
 radially projected; h(-v) = h(v) covers the other half) by a dual certificate at each cell
 centre, minus a Lipschitz term for the rest of the cell:
 - h(v)^2 = dist^2(0, conv{X_i v}) >= 2 min_i <x, X_i v> - |x|^2 for any x = S(alpha) v (the
-  Frank-Wolfe duality bound; the exemplars are centred with the weights, so t = 0), with alpha
-  from a nonnegative least squares;
+  Frank-Wolfe duality bound, from the convexity of |.|^2; the exemplars are centred with the
+  weights, so t = 0), with alpha from accelerated projected gradient on the simplex;
 - |h(v) - h(v')| <= L |v - v'| with L = max_i ||X_i|| (weighted operator norm), and a cell of
   side 2/g on the cube face lies within sqrt(2)/g of its centre on the sphere (radial
   projection from outside the unit ball is 1-Lipschitz).
@@ -27,9 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import nnls
-
-from .model import BilinearProblem, balance_dual, weighted_median
+from .model import BilinearProblem
 
 
 @dataclass(frozen=True)
@@ -52,22 +50,41 @@ def _directions(cells: np.ndarray) -> np.ndarray:
     return vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
 
 
-def _simplex_nnls(design: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Approximate argmin over the simplex of |design alpha - target| (sum(alpha) = 1 by a heavy row)."""
-    m = design.shape[1]
-    heavy = 1e4 * max(np.linalg.norm(design), 1.0)
-    alpha, _ = nnls(np.vstack([design, heavy * np.ones((1, m))]), np.r_[target, heavy], maxiter=50 * m)
-    alpha = np.maximum(alpha, 0.0)
-    return alpha / alpha.sum() if alpha.sum() > 0 else np.full(m, 1.0 / m)
+def _project_simplex(v: np.ndarray) -> np.ndarray:
+    """Euclidean projection of each row of ``v`` (K, m) onto the probability simplex."""
+    u = -np.sort(-v, axis=1)
+    cumulative = np.cumsum(u, axis=1) - 1.0
+    index = np.arange(1, v.shape[1] + 1)
+    rho = np.count_nonzero(u - cumulative / index > 0, axis=1)          # >= 1
+    theta = cumulative[np.arange(len(v)), rho - 1] / rho
+    return np.maximum(v - theta[:, None], 0.0)
 
 
-def _direction_bound(problem: BilinearProblem, v: np.ndarray, omega: np.ndarray) -> float:
-    """A lower bound of h(v) (module docstring) in the weighted norm of ``omega``."""
-    points = problem.exemplars @ v                       # (m, n): X_i v, centred with the weights
-    alpha = _simplex_nnls((points * np.sqrt(omega)).T, np.zeros(len(omega)))
-    x = alpha @ points
-    square = 2.0 * float(np.min(points @ (omega * x))) - float(omega @ x ** 2)
-    return float(np.sqrt(square)) if square > 0 else 0.0
+def _direction_bounds(problem: BilinearProblem, vectors: np.ndarray, omega: np.ndarray,
+                      iterations: int = 200) -> np.ndarray:
+    """Lower bounds of h(v) (module docstring) in the weighted norm of ``omega`` for every row
+    of ``vectors`` (K, 3). For the Gram matrices G = (<X_i v, X_j v>_omega) the points
+    x = sum alpha_i X_i v with alpha in the simplex give h(v)^2 >= 2 min_i (G alpha)_i -
+    alpha' G alpha (valid for any such alpha); alpha is taken from accelerated projected
+    gradient descent on alpha' G alpha over the simplex (all directions at once), keeping the
+    best bound met."""
+    points = np.einsum('ijk,Kk->Kij', problem.exemplars, vectors)        # (K, m, n): X_i v
+    gram = np.einsum('Kin,n,Kjn->Kij', points, omega, points)
+    K, m, _ = gram.shape
+    step = 1.0 / np.maximum(np.linalg.eigvalsh(gram)[:, -1], 1e-300)
+    alpha = np.full((K, m), 1.0 / m)
+    momentum, previous, t = alpha.copy(), alpha.copy(), 1.0
+    best = np.full(K, -np.inf)
+    for iteration in range(iterations):
+        gradient = np.matmul(gram, momentum[:, :, None])[:, :, 0]
+        alpha = _project_simplex(momentum - step[:, None] * gradient)
+        t_next = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t * t))
+        momentum = alpha + ((t - 1.0) / t_next) * (alpha - previous)
+        previous, t = alpha, t_next
+        if iteration % 20 == 19 or iteration == iterations - 1:
+            g_alpha = np.matmul(gram, alpha[:, :, None])[:, :, 0]
+            best = np.maximum(best, 2.0 * g_alpha.min(axis=1) - np.einsum('Ki,Ki->K', alpha, g_alpha))
+    return np.sqrt(np.maximum(best, 0.0))
 
 
 def _row_radius(problem: BilinearProblem, row: int, upper: float) -> float:
@@ -96,7 +113,7 @@ def camera_box(problem: BilinearProblem, upper: float, grid: int = 4, refinement
     for depth in range(refinements + 1):
         vectors = _directions(cells)
         radius = np.sqrt(2.0) * sides / 2.0
-        centre_bound = np.array([_direction_bound(problem, v, omega) for v in vectors])
+        centre_bound = _direction_bounds(problem, vectors, omega)
         evaluated += len(cells)
         lower = centre_bound - lipschitz * radius
         final = depth == refinements or evaluated + 4 * np.count_nonzero(lower < (1 - loss) * centre_bound) > max_cells

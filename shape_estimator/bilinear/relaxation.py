@@ -5,10 +5,13 @@ a_q alpha_i is replaced by a variable gamma_qi held between its McCormick envelo
 conv(a_q alpha_i) <= gamma_qi <= conc(a_q alpha_i) (eqs. (5)-(6)). The residual of entry
 l = 2 j + r is then linear: u_l - sum_{k,i} X_ijk gamma_(3r+k)i - t_r.
 
-- L1: the linear program (7) with each |residual| split into two nonnegative parts,
-  r = e+ - e-, minimizing sum omega (e+ + e-). This is eq. (7) in the standard form of a
-  simplex solver; eq. (8)'s mu-substitution serves interior-point solvers and gives the
-  same value. Solved with HiGHS (dual simplex, warm-started from the parent's basis).
+- L1: the linear program (7) in the mu form of eq. (8), one step further: with the signed
+  residual s = D gamma + t - u, eq. (8)'s mu_j = t_j - s_j >= 0 and t_j = s_j + mu_j; writing
+  e-_j = mu_j / 2 and e+_j = s_j + mu_j / 2 turns *both* inequalities of eq. (8) into simple
+  bounds e+, e- >= 0 on an equality row u - D gamma - t = e+ - e-, minimizing
+  sum omega (e+ + e-) = sum omega t_j (same value as (7) and (8)). Bounds are what a simplex
+  solver handles for free (the point of eq. (8) for interior-point solvers). Solved with
+  HiGHS (dual simplex, warm-started from the parent's basis).
 - L2: the relaxation (10), minimizing the squared norm sum omega r^2 (same minimizer as the
   SOCP's norm) as a QP with Clarabel; the exact offset is zero because image and exemplars
   are centred with the same weights. The residuals of each image row enter through the QR
@@ -68,7 +71,6 @@ def _new_highs():
             highs = highspy.Highs()
     highs.setOptionValue('output_flag', False)
     highs.setOptionValue('presolve', 'off')      # presolve would discard the warm-start basis
-    if os.environ.get('BB_EDGE'): highs.setOptionValue('simplex_dual_edge_weight_strategy', int(os.environ['BB_EDGE']))
     return highs
 
 
@@ -269,6 +271,7 @@ class McCormickRelaxation:
         self._basis = None
         self.solves = 0
         self.iterations = 0       # simplex iterations (L1)
+        self.lp_seconds = 0.0     # thread CPU seconds in HiGHS (L1)
 
     # ------------------------------------------------------------------ construction helpers
     def _orthographic_rows(self, start, rows, cols, vals):
@@ -455,7 +458,9 @@ class McCormickRelaxation:
                 return 'time_limit'
             # HiGHS compares time_limit with the instance's accumulated run time
             highs.setOptionValue('time_limit', float(highs.getRunTime() + budget))
+            started = time.thread_time()
             highs.run()
+            self.lp_seconds += time.thread_time() - started
             self.solves += 1
             self.iterations += int(highs.getInfo().simplex_iteration_count)
             status = highs.getModelStatus()
@@ -524,9 +529,11 @@ class McCormickRelaxation:
         P = sp.diags(self.quadratic if quadratic else np.zeros(self.num_vars)).tocsc()
         settings = clarabel.DefaultSettings()
         settings.verbose = False
-        tol = float(os.environ.get('BB_TOL', '1e-10'))
-        settings.tol_gap_abs = settings.tol_gap_rel = tol
-        settings.tol_feas = tol
+        # the bound is recomputed from the duals (safe_bound), so the tolerance only sets how
+        # close to the relaxation's optimum it is; 1e-8 costs fewer iterations than 1e-10 and
+        # loses nothing measurable at epsilon = 1e-3
+        settings.tol_gap_abs = settings.tol_gap_rel = 1e-8
+        settings.tol_feas = 1e-8
         settings.max_iter = 200
         solution = clarabel.DefaultSolver(sp.triu(P).tocsc(), cost, A, b, cones, settings).solve()
         self.solves += 1
@@ -551,8 +558,11 @@ class McCormickRelaxation:
         camera entry q < 6 and coefficient 6 + i in ``variables``, minimize and maximize it over
         the relaxation of ``box`` restricted to objective <= cutoff. Each new bound is the safe
         bound of its LP (L1) or SOCP (L2), so no point of the box with objective <= cutoff is
-        lost. All extremes are taken over the same relaxation (one round; the L1 LPs differ only
-        in their cost, so each warm-starts from the previous one). Stops early (keeping what it
+        lost. With ``sequential`` (Gauss-Seidel) every bound that moves by more than 1 % of the
+        variable's width is written into the envelopes before the next LP, which is still a
+        relaxation of the same points (they all lie in the tightened box), so later LPs in the
+        same round see tighter envelopes: at m = 20, N = 100 this needs about 40 % fewer LPs
+        than taking every extreme over the starting relaxation (Jacobi). Stops early (keeping what it
         has, which is still valid) at ``deadline`` (time.perf_counter()). ``bases`` maps
         (variable, sign) to the optimal HiGHS basis of the same LP for a related box (the
         parent's): each LP starts from it, which cuts the simplex iterations several-fold, and
@@ -620,7 +630,6 @@ class McCormickRelaxation:
                 if sequential:
                     after = tightened.camera_width.sum() + (tightened.alpha_hi - tightened.alpha_lo).sum()
                     width = (highs_[position] - lows[position])
-                    if os.environ.get('BB_LOG'): print('LP', variable, sign, round((before - after) / max(width, 1e-300), 3), self.iterations, flush=True)
                     if before - after > 1e-2 * width:
                         # Gauss-Seidel: the next LPs see the tighter envelopes (still a valid
                         # relaxation of the points of ``box`` with objective <= cutoff)

@@ -12,6 +12,20 @@ the envelopes become tight to second order. The upper bound is the relaxation's 
 (projected to s R_12 in orthographic mode) with its best coefficients, refined locally when
 it comes close to the incumbent (Sec. 4.3).
 
+The root box (the data box of :mod:`.bounds`) is tightened for up to ``root_tighten_rounds``
+rounds (Gauss-Seidel, see ``McCormickRelaxation.tighten``) and bounded after each; the rounds
+stop when that bound closes the gap or a round shrinks the box by less than 10 %. On the
+Sec. 6.1 data with m = 20, N = 100 most problems are certified at the root, with no branching:
+a round contracts every range by about a half, about as much as a bisection of the box and
+a tightening pass of each child do together.
+
+Validity of the global lower bound L = min(U, min over open boxes of their bounds): every box
+the search dropped had a bound >= the incumbent at that time (>= U now), or was proven to hold
+no point with objective <= that incumbent, or could not hold an orthographic camera; every
+bound is a safe dual bound of a relaxation of the box's points with objective <= the cutoff,
+and a child's bound is raised to its parent's (the child is a subset). So a global minimizer
+better than U lies in an open box whose bound is below its objective, and L <= f*.
+
 The search stops when the relative gap (U - L) / max(U, floor) <= epsilon, with the floor of
 shape_estimator.certificate.relative_gap, or at the node or time limit.
 """
@@ -42,10 +56,9 @@ class SearchSettings:
     tighten: bool = True            # bound tightening of the boxes
     tighten_every: int = 1          # ... at nodes whose depth is a multiple of this
     tighten_camera: bool = True     # ... of the camera entries too (else only alpha) below the root
-    root_tighten_rounds: int = 4
-    root_camera_rounds: int = 0     # rounds over the camera entries only, before those
+    root_tighten_rounds: int = 8    # at most; stopped once the root's bound closes the gap
     root_shrink: float = 0.9        # ... stopped once a round keeps more than this fraction of the widths
-    sequential: bool = False        # Gauss-Seidel tightening: each new bound enters the next LPs
+    sequential: bool = True         # Gauss-Seidel tightening: each new bound enters the next LPs
     workers: int = 2                # threads: the two children of a box are bounded in parallel
 
 
@@ -187,17 +200,14 @@ class BranchAndBound:
         root = None
         tic = time.perf_counter()
         if settings.tighten:
-            for round_ in range(max(settings.root_tighten_rounds, 1) + settings.root_camera_rounds):
+            for _ in range(max(settings.root_tighten_rounds, 1)):
                 before = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
-                camera_only = round_ < settings.root_camera_rounds
-                tightened = tighten_root(root_box, self.variables[:6] if camera_only else self.variables)
+                tightened = tighten_root(root_box, self.variables)
                 if tightened is None:
                     root_box = None
                     break
                 root_box = tightened
                 after = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
-                if camera_only:
-                    continue
                 timings['tighten'] += time.perf_counter() - tic
                 root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases)
                 tic = time.perf_counter()
