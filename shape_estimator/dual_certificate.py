@@ -1,5 +1,8 @@
 """Certify a candidate instead of solving the SDP blind (issue 8's dual-certificate route).
 
+The certificate is the one of Theorem 8 (Yang & Carlone 2020): a dual (SOS) point of the
+relaxation whose value equals the candidate's objective, i.e. a zero relative gap, eq. (24).
+
 For a feasible point x* of eq. (12) with moment vector m = m(x*) (rank-one, primal feasible
 for the relaxation of relaxation.py), a dual vector d of the SCS form (A y + s = b, s in the
 cones; dual: A^T d + q = 0, d in the cones) proves f(x*) optimal when, in addition,
@@ -15,14 +18,16 @@ are linear in d and imply -b . d = f(x*), the exact bound. What remains is to fi
 of that affine set whose blocks are positive semidefinite. The feasible directions are
 orthogonal to u, so the search works on the blocks restricted to u's complement; L-BFGS
 minimizes the squared negative part of their spectra and stops at the first point with none.
-The affine set is handled exactly by an orthogonal projector built from a sparse factorization
-of A^T A (once per relaxation) and a small Gram matrix of the face equations (per candidate).
+The affine set is handled exactly by an orthogonal projector built from the inverse of A^T A
+(block diagonal with small blocks, so sparse; once per relaxation) and a small Gram matrix of
+the face equations (per candidate).
 
 Whatever the search reaches, the bound reported is relaxation.valid_lower_bound of the final d
 (the dual residual and any negative eigenvalue are charged against it), so a wrong or
-inaccurate candidate gives a weak bound, never a false one. Typically a few tens of
-eigenvalue decompositions certify a globally optimal candidate; a non-optimal candidate (a
-local minimum) makes the face-restricted set empty and the search ends without a certificate.
+inaccurate candidate gives a weak bound, never a false one. On the Sec. 7.1 protocol 7 to 10
+spectra certify a globally optimal candidate; a non-optimal candidate (a local minimum) makes
+the face-restricted set empty, and an ill-conditioned basis (the shipped car exemplars) makes
+the search creep: both end without a certificate (STALL_CHECK_AFTER).
 """
 from __future__ import annotations
 
