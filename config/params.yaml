@@ -23,7 +23,7 @@
     noise_bound: 10.0           # pixels: largest inlier reprojection error (shape_sharp, robust_altern, bnb_l1)
     alpha: 0.0                  # lasso weight on the coefficients, eq. (11)
     gap_tolerance: 0.001        # relative gap, eq. (24), up to which an estimate counts as certified
-    certify_time_limit_s: 1.0   # SCS time budget per SDP solve; not certified in time -> WARN (0: none)
+    certify_time_limit_s: 1.0   # time budget per SDP solve / branch and bound; not certified in time -> WARN (0: none)
     sdp_fallback: false         # true: solve the SDP when the fast dual certificate search fails (slow)
 
     # Keypoint scores -> weights: binary (1), linear (score) or squared (score^2), for scores

@@ -73,8 +73,9 @@ PARAMETERS = {
                              'robust_altern, bnb_l1).', 0.01, 1e4, 10.0),
     'alpha': _floating('Lasso weight on the shape coefficients, eq. (11).', 0.0, 1e9, 0.0),
     'gap_tolerance': _floating('Largest relative duality gap, eq. (24), that counts as certified.', 1e-12, 0.5, 1e-3),
-    'certify_time_limit_s': _floating('Time budget of each SDP solve of Shape* / Shape# (SCS); an estimate '
-                                      'whose certificate is not reached in time is published as WARN. 0 = none.',
+    'certify_time_limit_s': _floating('Time budget of each SDP solve of Shape* / Shape# (SCS) and of a branch '
+                                      'and bound (bnb_l1, bnb_l2); an estimate whose certificate is not reached '
+                                      'in time is published as WARN. 0 = none (bnb: its own 10 s).',
                                       0.0, 3600.0, 1.0),
     'sdp_fallback': _plain('Solve the SDP (SCS, within certify_time_limit_s) when the dual certificate search '
                            'does not certify the estimate. false: publish it uncertified (WARN) at once, for '

@@ -27,7 +27,7 @@ from .camera import Intrinsics, MetricPose, image_plane_pose, metric_pose
 from .detections import Detection, Frame
 from .estimate import Estimate
 from .problem import ProblemError, minimum_visible_keypoints
-from .solvers import ROBUST_SOLVERS, SDP_CERTIFIED_SOLVERS, SOLVERS, make_solver
+from .solvers import BNB_SOLVERS, ROBUST_SOLVERS, SDP_CERTIFIED_SOLVERS, SOLVERS, make_solver
 
 # Detector score -> weight of eq. (11), applied to the keypoints whose score exceeds the threshold.
 SCORE_TO_WEIGHT = {
@@ -118,6 +118,10 @@ class PipelineConfig:
             if self.certify_time_limit_s > 0:
                 arguments['time_limit_s'] = self.certify_time_limit_s
             arguments['sdp_fallback'] = bool(self.sdp_fallback)
+        if self.solver in BNB_SOLVERS:
+            arguments['epsilon'] = self.gap_tolerance
+            if self.certify_time_limit_s > 0:
+                arguments['time_limit_s'] = self.certify_time_limit_s
         arguments.update(dict(self.solver_options))
         return arguments
 

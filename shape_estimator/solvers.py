@@ -77,6 +77,8 @@ def _bnb(norm):
 # gap_tolerance and time_limit_s.
 ROBUST_SOLVERS = frozenset({'shape_sharp', 'robust_altern', 'bnb_l1'})
 SDP_CERTIFIED_SOLVERS = frozenset({'shape_star', 'shape_sharp'})
+# The branch-and-bound solvers take their gap as epsilon and a time limit too.
+BNB_SOLVERS = frozenset({'bnb_l1', 'bnb_l2'})
 
 SOLVERS = {
     'shape_star': _shape_star,
