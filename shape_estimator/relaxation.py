@@ -290,8 +290,9 @@ class MomentRelaxation:
         moment_dual = matrices[0] + fold_matrix
         bound = -float(self.b @ dual) + float(residual[0])
         bound += min(float(np.linalg.eigvalsh(moment_dual)[0]), 0.0) * self.moment_trace_bound
-        for Y in matrices[1:]:
-            bound += min(float(np.linalg.eigvalsh(Y)[0]), 0.0) * self.localizing_trace_bound
+        if len(matrices) > 1:   # the localizing matrices all have one size: one batched call
+            smallest = np.linalg.eigvalsh(np.stack(matrices[1:]))[:, 0]
+            bound += float(np.sum(np.minimum(smallest, 0.0))) * self.localizing_trace_bound
         return bound
 
 
