@@ -117,6 +117,11 @@ def bench_shape_sharp(trials: int, reference_trials: int) -> dict:
         fast.solve_problem(problems[0])
         rows = {'default (local GNC, certified at the end)':
                 _summarize([clocked(fast.solve_problem, p) for p in problems])}
+        if label == 'car model':   # the node's configuration: no SDP after a failed search
+            node = ShapeSharp(basis, noise_bound=noise_bound, sdp_fallback=False, **limits)
+            node.solve_problem(problems[0])
+            rows['default, sdp_fallback=False (the node)'] = _summarize(
+                [clocked(node.solve_problem, p) for p in problems])
         paper = ShapeSharp(basis, noise_bound=noise_bound, inner_solver='shape_star', certify_candidates=False,
                            **limits)
         rows['paper (Shape* with SCS at every iteration)'] = _summarize(

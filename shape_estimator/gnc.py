@@ -26,7 +26,7 @@ INNER_SOLVERS = ('local', 'shape_star')
 # Noise-bound multipliers of the continuation retried after a collapse (loose to exact).
 COLLAPSE_RETRY_BOUND_FACTORS = (10.0, 3.0, 1.0)
 # Altern iterations of the local first solve (LM finishes; more change nothing measurable).
-FIRST_ALTERN_ITERATIONS = 10
+FIRST_ALTERN_ITERATIONS = 5
 FIRST_GAUSS_NEWTON_STEPS = 10
 
 
@@ -57,7 +57,8 @@ def gauss_newton_step(problem: ShapeProblem, rotation, coefficients, steps: int 
     """Damped Gauss-Newton steps on eq. (11) (translation eliminated by eq. (15)) over
     (R, c >= 0), R <- exp([omega]_x) R: the warm-started inner solve of Shape#. One fused
     pass per step, in the caller's units, with Marquardt scaling; coefficients at 0 whose
-    gradient pushes them out stay at 0. Never increases the objective."""
+    gradient pushes them out stay at 0. Never increases the objective. Returns (R, c, the N x 2
+    residuals z_i - Pi R S_i - t* with the translation t* of eq. (15) for these weights)."""
     w, z, D, Pi = problem.weights, problem.keypoints, problem.basis, problem.projection
     K, N = D.shape[:2]
     flat_basis = D.reshape(K, 3 * N)
@@ -106,7 +107,7 @@ def gauss_newton_step(problem: ShapeProblem, rotation, coefficients, steps: int 
             damping *= 10.0
         else:
             break
-    return R, c
+    return R, c, e
 
 
 class ShapeSharp:
@@ -175,17 +176,18 @@ class ShapeSharp:
         if self.inner_solver == 'shape_star' or (previous is None and self.first_solver == 'shape_star'):
             estimate = self.certifier.solve_problem(weighted)
             rotation, coefficients = estimate.rotation, estimate.coefficients
-        elif previous is None:   # Altern from the mean shape, then LM
+            translation = weighted.optimal_translation(rotation, coefficients)
+            residuals = problem.residuals(rotation, translation, coefficients)
+        elif previous is None:   # Altern from the mean shape, then Gauss-Newton
             normalized = NormalizedProblem.from_problem(weighted)
             coarse = altern(normalized, max_iterations=FIRST_ALTERN_ITERATIONS)
-            rotation, coefficients = gauss_newton_step(weighted, coarse.rotation,
-                                                       normalized.to_caller_coefficients(coarse.coefficients),
-                                                       FIRST_GAUSS_NEWTON_STEPS)
+            rotation, coefficients, residuals = gauss_newton_step(
+                weighted, coarse.rotation, normalized.to_caller_coefficients(coarse.coefficients),
+                FIRST_GAUSS_NEWTON_STEPS)
         else:
-            rotation, coefficients = gauss_newton_step(weighted, previous[0], previous[1], self.inner_iterations)
-        translation = weighted.optimal_translation(rotation, coefficients)
-        residuals_sq = np.sum(problem.residuals(rotation, translation, coefficients) ** 2, axis=1)
-        return rotation, coefficients, residuals_sq
+            rotation, coefficients, residuals = gauss_newton_step(weighted, previous[0], previous[1],
+                                                                  self.inner_iterations)
+        return rotation, coefficients, np.sum(residuals ** 2, axis=1)
 
     def _gnc_pass(self, problem: ShapeProblem, noise_sq: float, weights, state):
         """Algorithm 1 from the given weights: inner solve, residuals, eq. (A40), mu growth.
