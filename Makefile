@@ -6,7 +6,10 @@ DEPS_STAMP := $(VENV)/.deps-installed
 PKG_STAMP := $(VENV)/.package-installed
 PACKAGE_SOURCES := $(shell find shape_estimator msg_adapters config resource -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null) setup.py setup.cfg package.xml
 # The venv prefix holds share/ament_index, so ament_index_python finds the installed package.
+# One BLAS thread per process: the matrices are small, and a second OpenBLAS thread per
+# process doubled the node's CPU per frame here without making it faster.
 RUN_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)$${AMENT_PREFIX_PATH:+:$$AMENT_PREFIX_PATH} \
+	OPENBLAS_NUM_THREADS=$${OPENBLAS_NUM_THREADS:-1} \
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
 	FASTRTPS_DEFAULT_PROFILES_FILE=$(CURDIR)/config/fastdds_localhost.xml \
 	MPLBACKEND=Agg
