@@ -45,9 +45,13 @@ from .relaxation import MomentRelaxation
 # constraint c_k = 0: its localizing multiplier is left free. Callers snap such entries to 0.
 ACTIVE_COEFFICIENT = 1e-9
 # The search stops when, after STALL_CHECK_AFTER spectra, the penalty is still above
-# STALL_RATIO times its first value (see certify).
+# STALL_RATIO times its first value and fell by less than STALL_PROGRESS over the last
+# STALL_WINDOW spectra (see certify). Measured: certifiable candidates fall 50-100x per 5
+# spectra near the end (Prop. 9 needs 20-30 spectra), the car basis about 8x.
 STALL_CHECK_AFTER = 15
 STALL_RATIO = 1e-8
+STALL_WINDOW = 5
+STALL_PROGRESS = 0.05
 # found: the valid bound is within FOUND_GAP of the objective, relative to
 # max(|objective|, FOUND_FLOOR * q_0) as in certificate.relative_gap.
 FOUND_GAP = 1e-4
@@ -151,7 +155,7 @@ class CandidateCertifier:
         free = ~constrained
         evaluations = 0
         found = {}
-        first_total = {}
+        history = []
 
         class Feasible(Exception):
             pass
@@ -195,10 +199,11 @@ class CandidateCertifier:
                 negative = np.minimum(spectra - margin, 0.0)
                 total += float(np.sum(negative ** 2))
                 derivatives.append((bases * (2.0 * negative)[:, None, :]) @ np.swapaxes(bases, 1, 2))
-            first_total.setdefault('value', total)
-            # A certifiable candidate's penalty falls superlinearly (to 0 within about 10
-            # spectra here); an ill-conditioned or non-optimal one creeps: give up early.
-            stalled = evaluations >= STALL_CHECK_AFTER and total > STALL_RATIO * first_total['value']
+            history.append(total)
+            # A certifiable candidate's penalty falls superlinearly (to 0 within 10-30 spectra
+            # here); an ill-conditioned or non-optimal one creeps: give up early.
+            stalled = (evaluations >= STALL_CHECK_AFTER and total > STALL_RATIO * history[0]
+                       and total > STALL_PROGRESS * history[-1 - STALL_WINDOW])
             if smallest >= margin or evaluations >= max_evaluations or stalled:
                 found.update(d=d, feasible=smallest >= margin)
                 raise Feasible
