@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import collections
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -51,6 +50,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from bench.common import RESULTS_DIR, format_table, machine_info, write_json  # noqa: E402
+from shape_estimator.cli.common import stop_process  # noqa: E402
 
 DDS_PROFILE = REPO_ROOT / 'config' / 'fastdds_localhost.xml'
 PARAMS_FILE = REPO_ROOT / 'config' / 'params.yaml'
@@ -131,22 +131,10 @@ class NodeProcess:
         return self.log_path.read_text(errors='replace') if self.log_path.exists() else ''
 
     def stop(self, timeout_s: float = 15.0):
-        if self.process is None:
-            return None
-        if self.process.poll() is None:
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-                try:
-                    self.process.send_signal(sig)
-                except ProcessLookupError:
-                    break
-                try:
-                    self.process.wait(timeout_s)
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
+        code = stop_process(self.process, timeout_s=timeout_s)
         if self._log is not None and not self._log.closed:
             self._log.close()
-        return self.process.returncode
+        return code
 
 
 class Peer:

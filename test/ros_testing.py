@@ -23,6 +23,8 @@ from pathlib import Path
 
 import yaml
 
+from shape_estimator.cli.common import stop_process
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DDS_PROFILE = REPO_ROOT / 'config' / 'fastdds_localhost.xml'
 DEFAULT_PARAMS = REPO_ROOT / 'config' / 'params.yaml'
@@ -118,20 +120,10 @@ class NodeProcess:
         """Send ``sig`` and wait; escalate to SIGTERM, then SIGKILL. Returns the exit code."""
         if self.process is None:
             return 0
-        if self.process.poll() is None:
-            for escalation in (sig, signal.SIGTERM, signal.SIGKILL):
-                try:
-                    self.process.send_signal(escalation)
-                except ProcessLookupError:
-                    break
-                try:
-                    self.process.wait(timeout_s)
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
+        code = stop_process(self.process, sig, timeout_s)
         if not self._log_file.closed:
             self._log_file.close()
-        return self.process.returncode
+        return code
 
     def close(self):
         self.stop()

@@ -1,9 +1,31 @@
-"""What every command-line tool shares: one-line errors with exit status 2, JSON I/O."""
+"""What every command-line tool shares: one-line errors with exit status 2, JSON I/O, and
+stopping a child process."""
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
 import sys
 from pathlib import Path
+
+
+def stop_process(process: subprocess.Popen | None, first_signal=signal.SIGINT, timeout_s: float = 15.0):
+    """Send ``first_signal`` (a ROS node shuts down cleanly on SIGINT) and wait; escalate to
+    SIGTERM, then SIGKILL. Returns the exit code (None: never started)."""
+    if process is None:
+        return None
+    for sig in (first_signal, signal.SIGTERM, signal.SIGKILL):
+        if process.poll() is not None:
+            break
+        try:
+            process.send_signal(sig)
+        except ProcessLookupError:
+            break
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            continue
+    return process.returncode
 
 
 class InputError(ValueError):

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -36,7 +35,7 @@ from ..resources import resolve_share_path
 from ..solvers import SOLVERS
 from . import bag as bag_cli
 from . import evaluate as evaluate_cli
-from .common import InputError, run
+from .common import InputError, run, stop_process
 
 NODE = '/shape_estimator'
 DDS_PROFILE = 'config/fastdds_localhost.xml'
@@ -94,16 +93,9 @@ class NodeLauncher:
     def stop(self, timeout_s: float = 15.0) -> int:
         if self.process is None:
             return 0
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-            if self.process.poll() is not None:
-                break
-            self.process.send_signal(sig)
-            try:
-                self.process.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                continue
+        code = stop_process(self.process, timeout_s=timeout_s)
         self._log.close()
-        return self.process.returncode
+        return code
 
 
 def parse_args(argv):
