@@ -25,7 +25,8 @@ from .solvers import estimate_from_normalized
 INNER_SOLVERS = ('local', 'shape_star')
 # Noise-bound multipliers of the continuation retried after a collapse (loose to exact).
 COLLAPSE_RETRY_BOUND_FACTORS = (10.0, 3.0, 1.0)
-# Altern iterations of the local first solve (LM finishes; more change nothing measurable).
+# Altern iterations and Gauss-Newton steps of the local first solve (Altern gets close, Gauss-
+# Newton converges; more Altern iterations changed nothing measurable).
 FIRST_ALTERN_ITERATIONS = 5
 FIRST_GAUSS_NEWTON_STEPS = 10
 
@@ -117,11 +118,11 @@ class ShapeSharp:
     noise_bound: cbar of eq. (27), the largest inlier residual, in pixels.
     inner_solver: 'local' (default: damped Gauss-Newton warm-started from the previous iterate,
     gauss_newton_step, ``inner_iterations`` steps per GNC iteration; the weights change a
-    little per iteration, so one step tracks the minimizer) or 'shape_star' (a Shape* solve at every iteration, as in
-    the paper; slower). first_solver: the first iteration (all weights 1) with 'local'
-    (Altern from the mean shape + Gauss-Newton; default) or 'shape_star' (a global solve). Measured at
-    70 % outliers, K = 5 (20 trials): both reach the truth equally often (19 and 18 of 20),
-    the local start in a third of the time (bench/bench_camera_rate.py).
+    little per iteration, so one step tracks the minimizer) or 'shape_star' (a Shape* solve at
+    every iteration, as in the paper; slower). first_solver: the first iteration (all weights
+    1) with 'local' (Altern from the mean shape + Gauss-Newton; default) or 'shape_star' (a
+    global solve). Measured at 70 % outliers, K = 5, 20 seeded trials: the truth is reached in
+    19 and 18 of 20 trials, the local start in a third of the time (README, Shape#).
     mu_growth (1.4) and the initial mu follow the authors' GNC settings: mu_0 makes the
     surrogate convex for the first residuals, and growth 1.4 trades speed against the risk of
     freezing weights too early. Stops when the weights are binary and the TLS cost no longer
