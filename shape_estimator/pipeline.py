@@ -114,14 +114,11 @@ class PipelineConfig:
         if self.solver in ROBUST_SOLVERS:
             arguments['noise_bound'] = self.noise_bound
         if self.solver in SDP_CERTIFIED_SOLVERS:
-            arguments['gap_tolerance'] = self.gap_tolerance
-            if self.certify_time_limit_s > 0:
-                arguments['time_limit_s'] = self.certify_time_limit_s
-            arguments['sdp_fallback'] = bool(self.sdp_fallback)
+            arguments.update(gap_tolerance=self.gap_tolerance, sdp_fallback=bool(self.sdp_fallback))
         if self.solver in BNB_SOLVERS:
-            arguments['epsilon'] = self.gap_tolerance
-            if self.certify_time_limit_s > 0:
-                arguments['time_limit_s'] = self.certify_time_limit_s
+            arguments['epsilon'] = self.gap_tolerance      # the branch and bound's relative gap
+        if self.solver in SDP_CERTIFIED_SOLVERS | BNB_SOLVERS and self.certify_time_limit_s > 0:
+            arguments['time_limit_s'] = self.certify_time_limit_s
         arguments.update(dict(self.solver_options))
         return arguments
 
