@@ -58,6 +58,7 @@ FOUND_GAP = 1e-4
 FOUND_FLOOR = 1e-6
 
 
+
 @dataclass(frozen=True)
 class CandidateCertificate:
     lower_bound: float        # valid lower bound of the relaxation (normalized units)
@@ -117,9 +118,20 @@ class CandidateCertifier:
 
     # ------------------------------------------------------------------ the search
     def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 30,
-                margin: float = 0.0) -> CandidateCertificate:
+                margin: float = 0.0, start: np.ndarray | None = None,
+                target_gap: float | None = None, stall_check: bool = True,
+                deadline: float = np.inf) -> CandidateCertificate:
         """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
-        <= ACTIVE_COEFFICIENT are taken as c_k = 0). ``margin`` asks the face spectra to exceed it."""
+        <= ACTIVE_COEFFICIENT are taken as c_k = 0).
+
+        ``margin`` asks the face spectra to exceed it. ``start`` is a dual vector to start from
+        (projected onto the face's affine set), e.g. relaxation.objective_gram_dual; by default
+        the least-norm point of that set. ``target_gap`` stops the search as soon as the bound
+        that the spectra imply is within that relative gap of the objective (PSD spectra are not
+        needed for a bound within the caller's tolerance); ``found`` then means the valid bound
+        is within it, else within FOUND_GAP. ``stall_check`` False searches the whole budget
+        (an ill-conditioned basis makes the penalty creep for a long time before it closes the
+        gap); ``deadline`` (time.perf_counter) ends the search too."""
         tic = time.perf_counter()
         relaxation = self.relaxation
         K = relaxation.num_shapes
@@ -149,10 +161,13 @@ class CandidateCertifier:
         # The least-norm d with A^T d = -q, then moved inside null(A^T) until F d = 0.
         d0 = -self._A_gram_inverse @ q
         d0 = d0 - self._project_null(Ft @ scipy.linalg.cho_solve(factor, F @ d0))
+        if start is not None:
+            d0 = d0 + project(np.asarray(start, dtype=float) - d0)
 
         moment_face = _complement(moment_u)
         localizing_face = _complement(localizing_u)
         free = ~constrained
+        scale = max(abs(objective), FOUND_FLOOR * abs(float(q[0])), 1e-300)
         evaluations = 0
         found = {}
         history = []
@@ -185,6 +200,9 @@ class CandidateCertifier:
                 derivatives.append(((basis * (2.0 * negative)) @ basis.T)[None])
             else:
                 derivatives.append(np.zeros((1, self._moment.size, self._moment.size)))
+            # What the negative eigenvalues cost the bound (relaxation.valid_lower_bound charges
+            # the smallest eigenvalue of each block times the block's trace bound).
+            charge = max(-smallest, 0.0) * relaxation.moment_trace_bound if len(spectrum) else 0.0
             for blocks, face in ((localizing_blocks[constrained], localizing_face[None]),
                                  (localizing_blocks[free], None)):
                 if len(blocks) == 0:
@@ -196,16 +214,19 @@ class CandidateCertifier:
                     spectra, bases = np.linalg.eigh(np.swapaxes(face, 1, 2) @ blocks @ face)
                     bases = face @ bases
                 smallest = min(smallest, float(spectra[:, 0].min()))
+                charge += float(np.sum(np.maximum(-spectra[:, 0], 0.0))) * relaxation.localizing_trace_bound
                 negative = np.minimum(spectra - margin, 0.0)
                 total += float(np.sum(negative ** 2))
                 derivatives.append((bases * (2.0 * negative)[:, None, :]) @ np.swapaxes(bases, 1, 2))
             history.append(total)
             # A certifiable candidate's penalty falls superlinearly (to 0 within 10-30 spectra
             # here); an ill-conditioned or non-optimal one creeps: give up early.
-            stalled = (evaluations >= STALL_CHECK_AFTER and total > STALL_RATIO * history[0]
+            stalled = (stall_check and evaluations >= STALL_CHECK_AFTER and total > STALL_RATIO * history[0]
                        and total > STALL_PROGRESS * history[-1 - STALL_WINDOW])
-            if smallest >= margin or evaluations >= max_evaluations or stalled:
-                found.update(d=d, feasible=smallest >= margin)
+            stalled = stalled or time.perf_counter() > deadline
+            close_enough = target_gap is not None and charge <= target_gap * scale
+            if smallest >= margin or close_enough or evaluations >= max_evaluations or stalled:
+                found['d'] = d
                 raise Feasible
             gradient[self._moment.start:self._moment.stop] = self._moment.pack(derivatives[0])[0]
             localizing = np.empty((self._localizing_count, self._localizing.length))
@@ -216,7 +237,7 @@ class CandidateCertifier:
 
         try:
             point = _lbfgs(penalty, np.zeros_like(d0), max_evaluations)
-            found.update(d=d0 + point, feasible=False)   # the line search failed first
+            found['d'] = d0 + point   # the line search failed first
         except Feasible:
             pass
         d = found['d']
@@ -224,10 +245,9 @@ class CandidateCertifier:
         # PSD face spectra alone prove nothing when the face equations were inconsistent (a
         # candidate that is not a KKT point: the ridge above then makes the projection inexact);
         # found means the valid bound itself reaches the candidate's objective.
-        scale = max(abs(objective), FOUND_FLOOR * abs(float(q[0])), 1e-300)
-        reached = (objective - lower) / scale <= FOUND_GAP
+        reached = (objective - lower) / scale <= (FOUND_GAP if target_gap is None else target_gap)
         return CandidateCertificate(lower_bound=lower, objective=objective, dual=d, evaluations=evaluations,
-                                    found=bool(found['feasible'] and reached), seconds=time.perf_counter() - tic)
+                                    found=bool(reached), seconds=time.perf_counter() - tic)
 
 
 class _BlockLayout:
@@ -297,8 +317,8 @@ def _lbfgs(function, x, max_evaluations: int, memory: int = 8):
         if steps:
             s, y = steps[-1], changes[-1]
             direction = direction * ((s @ y) / (y @ y))
-        else:   # first step: scaled steepest descent, as L-BFGS-B starts
-            direction = direction / max(np.linalg.norm(direction), 1e-300)
+        else:   # first step: the Gauss-Newton length for a squared penalty, value / |gradient|^2
+            direction = direction * (value / max(gradient @ gradient, 1e-300))
         for (s, y), alpha in zip(zip(steps, changes), reversed(alphas)):
             beta = (y @ direction) / (y @ s)
             direction = direction + (alpha - beta) * s
@@ -307,14 +327,22 @@ def _lbfgs(function, x, max_evaluations: int, memory: int = 8):
             steps, changes = [], []
             direction, slope = -gradient, -(gradient @ gradient)
         step = 1.0
+        # With curvature pairs, a direction that needs many halvings is stale (the penalty is
+        # only piecewise smooth: eigenvalues cross): drop the memory and take a gradient step.
+        smallest_step = 1e-3 if steps else 1e-10
         while True:
             candidate = x + step * direction
             new_value, new_gradient = function(candidate)
             if new_value <= value + 1e-4 * step * slope:
                 break
             step *= 0.25
-            if step < 1e-10:
+            if step < smallest_step:
+                break
+        if step < smallest_step:
+            if not steps:
                 return x
+            steps, changes = [], []
+            continue
         s, y = candidate - x, new_gradient - gradient
         if s @ y > 1e-16 * (s @ s):
             steps.append(s)

@@ -221,13 +221,9 @@ class MomentRelaxation:
             self._objective_ids_cache = (np.array(lifted), pairs, coeff_ids)
         return self._objective_ids_cache
 
-    def objective_vector(self, problem: NormalizedProblem) -> np.ndarray:
-        """q with q . m(x) = f_n(x), the objective of eq. (12) in normalized units (see eq. (16)).
-
-        With y = c (x) r: f = sum_i w_i ||z_i||^2 - 2 g . y + y^T H y + alpha . c, where
-        g_k = vec(Pi^T Z^T W D_k) and H_kl = (sum_i w_i D_ki D_li^T) (x) Pi^T Pi.
-        """
-        lifted, pairs, coeff_ids = self._objective_ids()
+    def _objective_terms(self, problem: NormalizedProblem):
+        """f_n = q_0 - 2 g . y + y^T H y + alpha . c with y = c (x) vec(R) (column-major), where
+        q_0 = sum_i w_i ||z_i||^2, g_k = vec(Pi^T Z^T W D_k) and H_kl = (sum_i w_i D_ki D_li^T) (x) Pi^T Pi."""
         K = self.num_shapes
         w, z, D, Pi = problem.weights, problem.keypoints, problem.basis, problem.projection
         P = Pi.T @ Pi
@@ -236,12 +232,48 @@ class MomentRelaxation:
         g = g.transpose(0, 2, 1).reshape(K * 9)                  # column-major vec(R) ordering
         G = np.einsum('n,kna,lnb->kalb', w, D, D)                # (K, 3, K, 3)
         H = np.einsum('kalb,cd->kaclbd', G, P).reshape(K * 9, K * 9)
+        return float(np.sum(w * np.sum(z ** 2, axis=1))), g, H
+
+    def objective_vector(self, problem: NormalizedProblem) -> np.ndarray:
+        """q with q . m(x) = f_n(x), the objective of eq. (12) in normalized units (see eq. (16))."""
+        lifted, pairs, coeff_ids = self._objective_ids()
+        q0, g, H = self._objective_terms(problem)
         q = np.zeros(self.num_moments)
-        q[0] = float(np.sum(w * np.sum(z ** 2, axis=1)))
+        q[0] = q0
         np.add.at(q, lifted, -2.0 * g)
         q += np.bincount(pairs.ravel(), weights=H.ravel(), minlength=self.num_moments)
         q[coeff_ids] += problem.alpha
         return q
+
+    def objective_gram_dual(self, problem: NormalizedProblem) -> np.ndarray:
+        """The dual vector (SCS form) of the trivial SOS certificate f_n >= 0.
+
+        Eq. (12) is a sum of squares of polynomials linear in [1, c (x) r]:
+        f_n = [1; y]^T [[q_0, -g^T], [-g, H]] [1; y] (+ alpha . c, put on the (1, c_k) entries), a
+        Gram matrix Q on the moment basis. Y_M = Q with every other multiplier zero satisfies
+        A^T d + q = 0 exactly, with value -b . d = 0; Q is PSD when alpha = 0. A dual certificate
+        search started from the projection of this point onto a candidate's face starts much
+        closer to the certificate than the least-norm point (dual_certificate.py).
+        """
+        K = self.num_shapes
+        q0, g, H = self._objective_terms(problem)
+        position = {m: i for i, m in enumerate(self.moment_basis)}
+        rotation_position = {j: i for i, j in enumerate(self.rotation_entries)}
+        lifted = np.array([position[(k, K + rotation_position[j])] if j in rotation_position else -1
+                           for k in range(K) for j in range(9)])
+        seen = lifted >= 0           # entries of R that are not variables have g = H = 0 (see _objective_ids)
+        rows = lifted[seen]
+        gram = np.zeros((len(self.moment_basis), len(self.moment_basis)))
+        gram[0, 0] = q0
+        gram[0, rows] = gram[rows, 0] = -g[seen]
+        gram[np.ix_(rows, rows)] = H[np.ix_(seen, seen)]
+        coefficient_rows = np.array([position[(k,)] for k in range(K)])
+        gram[0, coefficient_rows] += problem.alpha / 2.0
+        gram[coefficient_rows, 0] += problem.alpha / 2.0
+        dual = np.zeros(self.A.shape[0])
+        start, stop, lower_i, lower_j = self._svec_slices[0]
+        dual[start:stop] = gram[lower_i, lower_j] * np.where(lower_i == lower_j, 1.0, np.sqrt(2.0))
+        return dual
 
     # ------------------------------------------------------------------ moments of a point
     def moment_vector(self, coefficients, rotation) -> np.ndarray:

@@ -29,6 +29,9 @@ BOUND_CONTACT = 1e-4
 OUTSIDE_CHECK_FROM = 0.9
 # Altern iterations of the local candidate (the LM polish of _candidate converges it).
 CANDIDATE_ALTERN_ITERATIONS = 5
+# The dual certificate search stops once the bound its spectra imply is within this fraction
+# of gap_tolerance (the valid bound, recomputed after, differs from it by round-off).
+SEARCH_GAP_FRACTION = 0.5
 
 
 RELAXATIONS = ('stiefel', 'reduced', 'full')
@@ -70,7 +73,10 @@ class ShapeStar:
     dual_certificate.py; SCS runs only when that does not certify. The bound is valid either
     way; the search only decides how fast it is found), ``sdp_fallback`` (False: when the
     search does not certify, return the candidate with the search's valid bound, not
-    certified, instead of solving the SDP: bounded latency for live streams).
+    certified, instead of solving the SDP: bounded latency for live streams),
+    ``certify_evaluations`` (spectra allowed to the second search, started from the trivial
+    certificate, when the first one stalls: what ill-conditioned bases such as the shipped
+    exemplar models need; 0 disables it; ``time_limit_s`` bounds it too).
     """
 
     name = 'shape_star'
@@ -79,7 +85,7 @@ class ShapeStar:
                  gap_tolerance: float = 1e-3, eps: float = 1e-8, refine_eps: float = 1e-10,
                  max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
                  max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel',
-                 certify_candidates: bool = True, sdp_fallback: bool = True):
+                 certify_candidates: bool = True, sdp_fallback: bool = True, certify_evaluations: int = 150):
         self.basis = validate_basis(basis)
         self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
@@ -94,6 +100,10 @@ class ShapeStar:
             raise ProblemError('coefficient_bound', 'must be > 0')
         if max_bound_expansions < 0:
             raise ProblemError('max_bound_expansions', 'must be >= 0')
+        if certify_evaluations < 0:
+            raise ProblemError('certify_evaluations', f'must be >= 0, got {certify_evaluations}')
+        self.certify_evaluations = int(certify_evaluations)
+        self.time_limit_s = float(time_limit_s)
         self.gap_tolerance = float(gap_tolerance)
         self.coefficient_bound = float(coefficient_bound)
         self.max_bound_expansions = int(max_bound_expansions)
@@ -198,13 +208,29 @@ class ShapeStar:
         if relative_gap(value, 0.0, float(q[0])) <= self.gap_tolerance:
             # An exact fit: the trivial bound 0 (see _estimate) certifies it, no search needed.
             return dict(candidate, lower=0.0, status='exact fit of a local candidate', ratio=float('inf'), rank=1)
-        found = self.certifier.certify(q, coefficients, candidate['rotation'])
-        if not found.found or relative_gap(value, found.lower_bound, float(q[0])) > self.gap_tolerance:
+        reference = float(q[0])
+        target = SEARCH_GAP_FRACTION * self.gap_tolerance
+        deadline = time.perf_counter() + self.time_limit_s if self.time_limit_s > 0 else np.inf
+        # First from the least-norm point of the face's affine set: a few spectra for
+        # well-conditioned bases, and it gives up early (the stall rule) on non-optimal candidates.
+        found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target, deadline=deadline)
+        evaluations = found.evaluations
+        if not found.found and self.certify_evaluations > 0:
+            # Then from the trivial certificate f >= 0 (relaxation.objective_gram_dual): close to
+            # the certificate of a small-residual fit, what nearly collinear exemplar bases need.
+            retry = self.certifier.certify(q, coefficients, candidate['rotation'],
+                                           max_evaluations=self.certify_evaluations,
+                                           start=self.relaxation.objective_gram_dual(normalized),
+                                           target_gap=target, stall_check=False, deadline=deadline)
+            evaluations += retry.evaluations
+            found = retry if retry.lower_bound > found.lower_bound else found
+        # Only the valid bound decides (a dual residual or a negative eigenvalue is charged to it).
+        if relative_gap(value, found.lower_bound, reference) > self.gap_tolerance:
             return dict(candidate, lower=found.lower_bound, ratio=float('nan'), rank=0,
-                        status=f'no dual certificate found for the local candidate ({found.evaluations} spectra)')
-        # The candidate's moment vector is optimal for the relaxation: a rank-one solution.
+                        status=f'no dual certificate found for the local candidate ({evaluations} spectra)')
+        # The relaxation's optimum is within the gap of a rank-one point: the candidate's.
         return dict(candidate, lower=found.lower_bound, ratio=float('inf'), rank=1,
-                    status=f'dual certificate of a local candidate ({found.evaluations} spectra)')
+                    status=f'dual certificate of a local candidate ({evaluations} spectra)')
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
         """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""

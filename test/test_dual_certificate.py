@@ -239,26 +239,67 @@ def _perturbations(rng, rotation, coefficients):
     yield 'arbitrary point, c = 0.5', rotation, np.full(len(coefficients), 0.5)
 
 
-def test_a_perturbed_candidate_gets_a_valid_bound():
+@pytest.mark.parametrize('start', ['least norm', 'trivial certificate'])
+def test_a_perturbed_candidate_gets_a_valid_bound(start):
     rng, normalized, q, rotation, coefficients, optimum = _global_candidate(9400)
     certifier = candidate_certifier(5)
-    exact = certifier.certify(q, coefficients, rotation)
+    options = {} if start == 'least norm' else dict(
+        start=moment_relaxation(5).objective_gram_dual(normalized), stall_check=False, max_evaluations=60)
+    exact = certifier.certify(q, coefficients, rotation, **options)
     assert exact.found and exact.lower_bound == pytest.approx(optimum, rel=1e-4)
     assert exact.lower_bound <= optimum * (1 + 1e-9)
     for label, R, c in _perturbations(rng, rotation, coefficients):
-        result = certifier.certify(q, c, R)
+        result = certifier.certify(q, c, R, **options)
         assert result.objective == pytest.approx(normalized.objective(R, c), rel=1e-9), label
         assert result.objective > optimum, label
         assert result.lower_bound <= optimum * (1 + 1e-9), (label, result.lower_bound, optimum)
 
 
-def test_found_means_certified():
+@pytest.mark.parametrize('target_gap', [None, 5e-4])
+def test_found_means_certified(target_gap):
     rng, normalized, q, rotation, coefficients, optimum = _global_candidate(9400)
     certifier = candidate_certifier(5)
+    limit = 1e-4 if target_gap is None else target_gap
     for label, R, c in _perturbations(rng, rotation, coefficients):
-        result = certifier.certify(q, c, R)
-        if result.found:   # a feasible dual on the face proves f(x*) optimal for the relaxation
-            assert result.lower_bound >= result.objective * (1 - 1e-3), (label, result.lower_bound, result.objective)
+        result = certifier.certify(q, c, R, target_gap=target_gap)
+        if result.found:   # the valid bound is within the gap asked for
+            assert result.lower_bound >= result.objective * (1 - limit), (label, result.lower_bound, result.objective)
+            assert result.lower_bound <= optimum * (1 + 1e-9), label
+
+
+def test_target_gap_stops_the_search_early_with_the_bound_it_promised():
+    """On the shipped car exemplars (ill-conditioned) the search from the trivial certificate
+    reaches a bound within 1e-3 well before its spectra become PSD."""
+    from shape_estimator.models import load_model
+    from shape_estimator.resources import resolve_share_path
+    from shape_estimator.synth import SceneConfig, generate_scene
+    car = load_model(resolve_share_path('config/models/car.yaml'))
+    scene = generate_scene(car, SceneConfig(camera='weak', noise_px=1.0), 0)
+    problem = ShapeProblem.create(scene.keypoints, car.shapes, scene.weights)
+    normalized = NormalizedProblem.from_problem(problem)
+    K = car.num_shapes
+    q = moment_relaxation(K).objective_vector(normalized)
+    local = altern(normalized, upper=1.0, max_iterations=5)
+    local = refine(normalized, local.coefficients, local.rotation, upper=1.0)
+    options = dict(start=moment_relaxation(K).objective_gram_dual(normalized), stall_check=False,
+                   max_evaluations=400)
+    certifier = candidate_certifier(K)
+    early = certifier.certify(q, local.coefficients, local.rotation, target_gap=1e-3, **options)
+    exact = certifier.certify(q, local.coefficients, local.rotation, **options)
+    assert early.found and exact.found
+    assert early.evaluations < exact.evaluations
+    assert local.objective * (1 - 1e-3) <= early.lower_bound <= exact.lower_bound <= local.objective * (1 + 1e-9)
+    # the default start does not get there in the same budget (why Shape* retries from this one)
+    plain = certifier.certify(q, local.coefficients, local.rotation, target_gap=1e-3, stall_check=False,
+                              max_evaluations=early.evaluations)
+    assert not plain.found and plain.lower_bound < early.lower_bound
+
+
+def test_deadline_ends_the_search_without_a_certificate():
+    _, normalized, q, rotation, coefficients, optimum = _global_candidate(9400)
+    result = candidate_certifier(5).certify(q, coefficients, rotation, deadline=0.0)
+    assert result.evaluations == 1 and not result.found
+    assert result.lower_bound <= optimum * (1 + 1e-9)
 
 
 # ---------------------------------------------------------------------------- linear algebra

@@ -112,6 +112,37 @@ def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, variant):
         assert value == pytest.approx(expected, rel=1e-12, abs=1e-14 * abs(q).max())
 
 
+@pytest.mark.parametrize('variant', sorted(VARIANTS))
+@pytest.mark.parametrize('num_shapes', [1, 3, 5])
+def test_objective_gram_dual_is_the_trivial_certificate(num_shapes, variant):
+    """Y_M = the Gram matrix of eq. (12)'s residuals: dual feasible up to round-off, value 0,
+    PSD without the lasso term, and m(x)^T Y_M m(x) = f_n(x) at random points."""
+    relaxation = _relaxation(num_shapes, variant)
+    rng = np.random.default_rng(10 + num_shapes)
+    for alpha in (0.0, 0.2):
+        normalized = _problem(num_shapes, seed=num_shapes, alpha=alpha)
+        q = relaxation.objective_vector(normalized)
+        dual = relaxation.objective_gram_dual(normalized)
+        assert np.abs(relaxation.A.T @ dual + q).max() <= 1e-12 * np.abs(q).max()
+        assert -relaxation.b @ dual == 0.0
+        _, matrices = relaxation.split_dual(dual)
+        assert all(np.all(Y == 0.0) for Y in matrices[1:])
+        gram = matrices[0]
+        smallest = np.linalg.eigvalsh(gram)[0]
+        if alpha == 0.0:
+            assert smallest >= -1e-12 * np.abs(gram).max()
+            # the valid bound of the trivial certificate is 0 (up to round-off)
+            assert abs(relaxation.valid_lower_bound(q, dual)) <= 1e-9 * q[0]
+        else:
+            assert smallest < 0.0     # the lasso entries on (1, c_k) break the PSD property
+        for _ in range(3):
+            coefficients, rotation = rng.uniform(0, 2.0, num_shapes), random_rotation(rng)
+            moments = relaxation.moment_vector(coefficients, rotation)
+            basis_vector = moments[[relaxation.index[m] for m in relaxation.moment_basis]]
+            assert basis_vector @ gram @ basis_vector == pytest.approx(normalized.objective(rotation, coefficients),
+                                                                        rel=1e-10)
+
+
 @pytest.mark.parametrize('variant', ['reduced', 'stiefel'])
 @pytest.mark.parametrize('num_shapes', [1, 4])
 def test_rank_one_moments_are_feasible_and_the_blocks_are_the_right_outer_products(num_shapes, variant):

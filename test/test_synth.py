@@ -11,7 +11,8 @@ import pytest
 
 from shape_estimator.cli import synth as synth_cli
 from shape_estimator.models import load_model
-from shape_estimator.problem import ProblemError, ShapeProblem
+from shape_estimator.local import multistart
+from shape_estimator.problem import NormalizedProblem, ProblemError, ShapeProblem
 from shape_estimator.rotations import rotation_angle_deg
 from shape_estimator.shape_star import ShapeStar
 from shape_estimator.synth import LEVEL_VIEW, SceneConfig, generate_scene, road_rotation
@@ -235,13 +236,12 @@ def test_cli_writes_scene_and_truth(tmp_path, capsys):
 # shape error 0.006-0.011, scale within 1.2 %, the largest coefficient error 0.15-0.22.
 # SCS needs about 10^5 iterations on this basis before the Shape* relaxation certifies (tight:
 # relative gap 2.3e-4, eigenvalue ratio 1.7e9 on the noisy seed 0, 680 s on a loaded 2-core
-# machine); with the default 20000 iterations it stops at 'solved (inaccurate)' with gaps of
-# 10 to 10^3; the dual certificate search of dual_certificate.py (which certifies Sec. 7.1
-# problems in a few spectra) stalls too (face spectrum from -6e-4 to 160 after 300 steps).
-# Noise-free, the optimum is 0: the trivial bound certifies the exact fit (test below, fast).
-# The fast noisy test therefore runs Shape* with a time limit and checks what it must get right
-# without converging (the polished pose and shape, a valid lower bound); the noisy
-# certification test runs on request: SHAPE_ESTIMATOR_SLOW_TESTS=1.
+# machine); with the default 20000 iterations it stops at 'solved (inaccurate)'. The dual
+# certificate search of dual_certificate.py stalls from its default start (the least-norm
+# point of the face's affine set) but certifies these views from the trivial certificate
+# f >= 0 (relaxation.objective_gram_dual) in 57-147 spectra, 0.25-0.56 s (seeds 0-7, 1 px).
+# Noise-free, the optimum is 0: the trivial bound certifies the exact fit (test below).
+# The SCS route on the car runs on request only: SHAPE_ESTIMATOR_SLOW_TESTS=1.
 SLOW_TESTS = os.environ.get('SHAPE_ESTIMATOR_SLOW_TESTS') == '1'
 
 
@@ -295,10 +295,33 @@ def test_shape_star_certifies_noise_free_car_views(seed):
     check_recovery(estimate, scene, 1e-3, 1e-4)
 
 
+@pytest.mark.parametrize('seed', [0, 3])
+def test_shape_star_certifies_noisy_car_views_by_the_fast_path(seed):
+    """1 px noise: the dual certificate search (no SDP) certifies the candidate; the bound it
+    reports is below every feasible objective we can find independently (the truth's, a
+    multistart's), and the pose and shape are recovered."""
+    scene = generate_scene(CAR, SceneConfig(camera='weak', noise_px=1.0), seed)
+    estimate = ShapeStar(CAR.shapes, sdp_fallback=False).solve(scene.keypoints, scene.weights)
+    certificate = estimate.certificate
+    assert certificate.certified, certificate.to_dict()
+    assert certificate.solver_status.startswith('dual certificate of a local candidate'), certificate.solver_status
+    assert certificate.relative_gap <= 1e-3 and not certificate.coefficient_bound_active
+    truth = scene.truth
+    problem = ShapeProblem.create(scene.keypoints, scene.basis, scene.weights)
+    true_objective = problem.objective(truth.rotation, truth.translation, truth.coefficients)
+    assert certificate.lower_bound <= estimate.objective <= true_objective
+    normalized = NormalizedProblem.from_problem(problem)
+    best = multistart(normalized, 8, np.random.default_rng(seed))
+    assert certificate.lower_bound <= best.objective * normalized.objective_scale * (1 + 1e-9)
+    # certified within 1e-3: no local search does better than the estimate by more than that
+    assert estimate.objective <= best.objective * normalized.objective_scale * (1 + 1e-3)
+    check_recovery(estimate, scene, 1.0, 0.02)
+
+
 @pytest.mark.skipif(not SLOW_TESTS, reason='about 10 minutes per solve: set SHAPE_ESTIMATOR_SLOW_TESTS=1')
 @pytest.mark.parametrize('noise_px, rotation_deg, shape_error', [(1.0, 1.0, 0.02)])
-def test_shape_star_certifies_on_the_car_model(noise_px, rotation_deg, shape_error):
-    solver = ShapeStar(CAR.shapes, max_iters=200000)
+def test_shape_star_certifies_on_the_car_model_by_scs(noise_px, rotation_deg, shape_error):
+    solver = ShapeStar(CAR.shapes, max_iters=200000, certify_candidates=False)
     scene = generate_scene(CAR, SceneConfig(camera='weak', noise_px=noise_px), 0)
     estimate = solver.solve(scene.keypoints, scene.weights)
     certificate = estimate.certificate
