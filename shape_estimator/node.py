@@ -80,6 +80,10 @@ PARAMETERS = {
     'sdp_fallback': _plain('Solve the SDP (SCS, within certify_time_limit_s) when the dual certificate search '
                            'does not certify the estimate. false: publish it uncertified (WARN) at once, for '
                            'bounded latency.', False),
+    'certify_evaluations': _integer('Spectra (about 4 ms each for the car) of the second dual certificate '
+                                    'search, started from the trivial certificate, when the first stalls: '
+                                    'what the ill-conditioned exemplar models need to certify. 0 = off '
+                                    '(lowest latency, such estimates are published uncertified).', 0, 100000, 150),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
@@ -103,6 +107,7 @@ PARAMETERS = {
 }
 # Parameters that shape the pipeline (a change rebuilds it, re-using what it can).
 PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certify_time_limit_s', 'sdp_fallback',
+                       'certify_evaluations',
                        'score_threshold', 'score_to_weight',
                        'min_visible_keypoints', 'coefficient_output', 'max_pixel_coordinate')
 

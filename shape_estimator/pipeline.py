@@ -74,6 +74,7 @@ class PipelineConfig:
     gap_tolerance: float = 1e-3          # relative gap eq. (24) that counts as certified
     certify_time_limit_s: float = 0.0    # SCS time budget per SDP solve (certifiable solvers); 0 = none
     sdp_fallback: bool = True            # solve the SDP when the dual certificate search does not certify
+    certify_evaluations: int = 150       # spectra of the second certificate search (ill-conditioned bases); 0 = off
     score_threshold: float = 0.0         # keypoints with score <= threshold get weight 0
     score_to_weight: str = 'binary'      # a key of SCORE_TO_WEIGHT
     min_visible_keypoints: int = 0       # 0: the least that determines the unknowns
@@ -93,6 +94,8 @@ class PipelineConfig:
             raise ProblemError('gap_tolerance', f'must be in (0, 1), got {self.gap_tolerance}')
         if not (np.isfinite(self.certify_time_limit_s) and self.certify_time_limit_s >= 0):
             raise ProblemError('certify_time_limit_s', f'must be >= 0, got {self.certify_time_limit_s}')
+        if not (isinstance(self.certify_evaluations, (int, np.integer)) and self.certify_evaluations >= 0):
+            raise ProblemError('certify_evaluations', f'must be an integer >= 0, got {self.certify_evaluations!r}')
         if not (np.isfinite(self.score_threshold) and self.score_threshold >= 0):
             raise ProblemError('score_threshold', f'must be >= 0, got {self.score_threshold}')
         if self.score_to_weight not in SCORE_TO_WEIGHT:
@@ -114,7 +117,8 @@ class PipelineConfig:
         if self.solver in ROBUST_SOLVERS:
             arguments['noise_bound'] = self.noise_bound
         if self.solver in SDP_CERTIFIED_SOLVERS:
-            arguments.update(gap_tolerance=self.gap_tolerance, sdp_fallback=bool(self.sdp_fallback))
+            arguments.update(gap_tolerance=self.gap_tolerance, sdp_fallback=bool(self.sdp_fallback),
+                             certify_evaluations=int(self.certify_evaluations))
         if self.solver in BNB_SOLVERS:
             arguments['epsilon'] = self.gap_tolerance      # the branch and bound's relative gap
         if self.solver in SDP_CERTIFIED_SOLVERS | BNB_SOLVERS and self.certify_time_limit_s > 0:

@@ -195,6 +195,9 @@ def test_solvers_are_built_once_and_reused_when_their_options_do_not_change():
     assert changed.solver_for('toy').gap_tolerance == 1e-4
     metric = pipeline.reconfigured(intrinsics=Intrinsics(500.0, 550.0, 0.0, 0.0))
     assert metric.solver_for('toy').sy == pytest.approx(1.1)
+    budget = pipeline.reconfigured(certify_evaluations=7)
+    assert budget.solver_for('toy').certify_evaluations == 7
+    assert pipeline.solver_for('toy').certify_evaluations == PipelineConfig().certify_evaluations
 
 
 @pytest.mark.parametrize('changes, field', [
@@ -202,7 +205,8 @@ def test_solvers_are_built_once_and_reused_when_their_options_do_not_change():
     (dict(gap_tolerance=1.0), 'gap_tolerance'), (dict(score_threshold=float('nan')), 'score_threshold'),
     (dict(score_to_weight='cubic'), 'score_to_weight'), (dict(min_visible_keypoints=-1), 'min_visible_keypoints'),
     (dict(coefficient_output='raw'), 'coefficient_output'), (dict(max_pixel_coordinate=0.0), 'max_pixel_coordinate'),
-    (dict(solver_options=(('eps', 5.0),)), 'eps'),
+    (dict(solver_options=(('eps', 5.0),)), 'eps'), (dict(certify_evaluations=-1), 'certify_evaluations'),
+    (dict(certify_evaluations=2.5), 'certify_evaluations'),
 ])
 def test_invalid_settings_are_refused_naming_the_field(changes, field):
     config = PipelineConfig(solver='shape_star', **{k: v for k, v in changes.items() if k != 'solver'})
