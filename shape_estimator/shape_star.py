@@ -32,6 +32,18 @@ CANDIDATE_ALTERN_ITERATIONS = 5
 # The dual certificate search stops once the bound its spectra imply is within this fraction
 # of gap_tolerance (the valid bound, recomputed after, differs from it by round-off).
 SEARCH_GAP_FRACTION = 0.5
+# A basis whose centred shapes have sigma_min / sigma_max below this is nearly collinear
+# (exemplar models: car 7.5e-4, human 6.4e-4; Gaussian Sec. 7.1 bases 0.4-0.9): the search from
+# the least-norm start never certifies those (measured on the car: 0 of 6 in 300 spectra), so
+# it starts from the trivial certificate at once.
+COLLINEAR_BASIS = 1e-2
+
+
+def basis_condition(basis: np.ndarray) -> float:
+    """sigma_min / sigma_max of the K centred basis shapes stacked as rows (1 for K = 1)."""
+    centred = basis - basis.mean(axis=1, keepdims=True)
+    values = np.linalg.svd(centred.reshape(len(basis), -1), compute_uv=False)
+    return float(values[-1] / values[0]) if values[0] > 0 else 0.0
 
 
 RELAXATIONS = ('stiefel', 'reduced', 'full')
@@ -103,6 +115,7 @@ class ShapeStar:
         if certify_evaluations < 0:
             raise ProblemError('certify_evaluations', f'must be >= 0, got {certify_evaluations}')
         self.certify_evaluations = int(certify_evaluations)
+        self.collinear_basis = basis_condition(self.basis) < COLLINEAR_BASIS
         self.time_limit_s = float(time_limit_s)
         self.gap_tolerance = float(gap_tolerance)
         self.coefficient_bound = float(coefficient_bound)
@@ -211,26 +224,33 @@ class ShapeStar:
         reference = float(q[0])
         target = SEARCH_GAP_FRACTION * self.gap_tolerance
         deadline = time.perf_counter() + self.time_limit_s if self.time_limit_s > 0 else np.inf
-        # First from the least-norm point of the face's affine set: a few spectra for
-        # well-conditioned bases, and it gives up early (the stall rule) on non-optimal candidates.
-        found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target, deadline=deadline)
-        evaluations = found.evaluations
-        if not found.found and self.certify_evaluations > 0:
-            # Then from the trivial certificate f >= 0 (relaxation.objective_gram_dual): close to
-            # the certificate of a small-residual fit, what nearly collinear exemplar bases need.
-            retry = self.certifier.certify(q, coefficients, candidate['rotation'],
-                                           max_evaluations=self.certify_evaluations,
-                                           start=self.relaxation.objective_gram_dual(normalized),
-                                           target_gap=target, stall_check=False, deadline=deadline)
-            evaluations += retry.evaluations
-            found = retry if retry.lower_bound > found.lower_bound else found
-        # Only the valid bound decides (a dual residual or a negative eigenvalue is charged to it).
-        if relative_gap(value, found.lower_bound, reference) > self.gap_tolerance:
-            return dict(candidate, lower=found.lower_bound, ratio=float('nan'), rank=0,
-                        status=f'no dual certificate found for the local candidate ({evaluations} spectra)')
-        # The relaxation's optimum is within the gap of a rank-one point: the candidate's.
-        return dict(candidate, lower=found.lower_bound, ratio=float('inf'), rank=1,
-                    status=f'dual certificate of a local candidate ({evaluations} spectra)')
+        searches = []
+        if not self.collinear_basis:
+            # From the least-norm point of the face's affine set: a few spectra for
+            # well-conditioned bases; gives up early (the stall rule) on non-optimal candidates.
+            searches.append(dict())
+        if self.certify_evaluations > 0:
+            # From the trivial certificate f >= 0 (relaxation.objective_gram_dual): close to the
+            # certificate of a small-residual fit, what nearly collinear exemplar bases need.
+            searches.append(dict(max_evaluations=self.certify_evaluations, stall_check=False,
+                                 start=self.relaxation.objective_gram_dual(normalized)))
+        lower, evaluations = float('-inf'), 0
+        for options in searches:
+            found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target,
+                                           deadline=deadline, **options)
+            evaluations += found.evaluations
+            lower = max(lower, found.lower_bound)
+            if relative_gap(value, lower, reference) <= self.gap_tolerance:
+                # Only the valid bound decides (a dual residual or a negative eigenvalue is
+                # charged to it); the relaxation's optimum is then within the gap of a rank-one
+                # point, the candidate's.
+                return dict(candidate, lower=lower, ratio=float('inf'), rank=1,
+                            status=f'dual certificate of a local candidate ({evaluations} spectra)')
+        if not searches:
+            status = 'no dual certificate search (nearly collinear basis and certify_evaluations = 0)'
+        else:
+            status = f'no dual certificate found for the local candidate ({evaluations} spectra)'
+        return dict(candidate, lower=lower, ratio=float('nan'), rank=0, status=status)
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
         """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""

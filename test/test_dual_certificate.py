@@ -391,3 +391,40 @@ def test_without_sdp_fallback_the_metadata_does_not_claim_a_certificate():
     cert = estimate.certificate
     assert not cert.certified
     assert not cert.solver_status.startswith(FAST) and cert.rank != 1, (cert.solver_status, cert.rank, cert.eig_ratio)
+
+
+# ---------------------------------------------------------------------------- nearly collinear bases
+def test_basis_condition_separates_exemplar_models_from_random_bases():
+    from shape_estimator.models import load_model
+    from shape_estimator.resources import resolve_share_path
+    from shape_estimator.shape_star import COLLINEAR_BASIS, basis_condition
+    for name in ('car', 'human'):
+        model = load_model(resolve_share_path(f'config/models/{name}.yaml'))
+        assert basis_condition(model.shapes) < COLLINEAR_BASIS, name
+        assert ShapeStar(model.shapes).collinear_basis
+    rng = np.random.default_rng(3)
+    for num_shapes in (1, 5, 20):
+        basis = rng.normal(size=(num_shapes, 30, 3))
+        assert basis_condition(basis) > 10 * COLLINEAR_BASIS
+        assert not ShapeStar(basis).collinear_basis
+    # a basis with two identical shapes is singular
+    twin = rng.normal(size=(2, 30, 3))
+    twin[1] = twin[0]
+    assert basis_condition(twin) < 1e-12
+
+
+def test_collinear_basis_without_a_search_budget_is_reported_uncertified_at_once():
+    from shape_estimator.models import load_model
+    from shape_estimator.resources import resolve_share_path
+    from shape_estimator.synth import SceneConfig, generate_scene
+    car = load_model(resolve_share_path('config/models/car.yaml'))
+    scene = generate_scene(car, SceneConfig(camera='weak', noise_px=1.0), 0)
+    estimate = ShapeStar(car.shapes, sdp_fallback=False, certify_evaluations=0).solve(scene.keypoints, scene.weights)
+    certificate = estimate.certificate
+    assert not certificate.certified
+    assert certificate.solver_status.startswith('no dual certificate search'), certificate.solver_status
+    assert certificate.lower_bound == 0.0 and certificate.relative_gap == 1.0
+    # the same view with the budget is certified (test_synth checks it against the truth)
+    budget = ShapeStar(car.shapes, sdp_fallback=False).solve(scene.keypoints, scene.weights)
+    assert budget.certificate.certified
+    assert budget.objective == pytest.approx(estimate.objective, rel=1e-9)
