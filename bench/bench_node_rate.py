@@ -24,6 +24,7 @@ queueing part (latency - solve time), the certified fraction, the status levels 
 the node's CPU use and the machine's load average.
 
     PYTHONPATH=. .venv/bin/python bench/bench_node_rate.py [--quick] [--rates 20 30] [--duration S]
+        [--set NAME=VALUE ...]   (node parameter overrides, e.g. --set certify_evaluations=0)
 
 (with the Makefile's RUN_ENV; DDS is kept on loopback: the Fast DDS profile
 config/fastdds_localhost.xml must exist, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; ROS_DOMAIN_ID
@@ -470,6 +471,8 @@ def main(argv=None) -> int:
     parser.add_argument('--duration', type=float, default=None, help='seconds of input per rate')
     parser.add_argument('--timeout', type=float, default=None, help='hard timeout of the whole run, s')
     parser.add_argument('--output', type=Path, default=None, help='JSON path (default bench/results/node_rate.json)')
+    parser.add_argument('--set', dest='settings', action='append', default=[], metavar='NAME=VALUE',
+                        help='override a node parameter (YAML value), e.g. --set certify_evaluations=0')
     args = parser.parse_args(argv)
     duration = args.duration or (8.0 if args.quick else 20.0)
     hard_timeout = args.timeout or len(args.rates) * (duration + STARTUP_TIMEOUT_S + WARMUP_TIMEOUT_S
@@ -493,6 +496,11 @@ def main(argv=None) -> int:
     model, config, messages = make_messages(NUM_SCENES + 1, seed=2008)
     overrides = dict(model_files=[str(MODELS['car']), str(MODELS['human'])], input_type='polygon_stamped',
                      **INTRINSICS)
+    for setting in args.settings:
+        name, separator, value = setting.partition('=')
+        if not separator or not name:
+            parser.error(f'--set wants NAME=VALUE, got {setting!r}')
+        overrides[name] = yaml.safe_load(value)
     shipped = yaml.safe_load(PARAMS_FILE.read_text())['/**']['ros__parameters']
     node_parameters = {**shipped, **overrides}
     report = {'machine': machine_info(), 'source': source_state(), 'quick': args.quick,
@@ -503,6 +511,7 @@ def main(argv=None) -> int:
                        'solver': node_parameters['solver'],
                        'certify_time_limit_s': node_parameters['certify_time_limit_s'],
                        'sdp_fallback': node_parameters.get('sdp_fallback', '(not a parameter)'),
+                       'certify_evaluations': node_parameters.get('certify_evaluations', '(not a parameter)'),
                        'noise_bound': node_parameters['noise_bound'], 'queue_depth': node_parameters['queue_depth'],
                        'input_qos': node_parameters['input_qos']},
               'scene': {**SCENE, 'model': model.name, 'keypoints': len(model.keypoint_names),

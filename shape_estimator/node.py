@@ -80,10 +80,11 @@ PARAMETERS = {
     'sdp_fallback': _plain('Solve the SDP (SCS, within certify_time_limit_s) when the dual certificate search '
                            'does not certify the estimate. false: publish it uncertified (WARN) at once, for '
                            'bounded latency.', False),
-    'certify_evaluations': _integer('Spectra (about 4 ms each for the car) of the second dual certificate '
-                                    'search, started from the trivial certificate, when the first stalls: '
-                                    'what the ill-conditioned exemplar models need to certify. 0 = off '
-                                    '(lowest latency, such estimates are published uncertified).', 0, 100000, 150),
+    'certify_evaluations': _integer('Spectra (about 4 ms each for the car) of the dual certificate search '
+                                    'started from the trivial certificate, which nearly collinear exemplar '
+                                    'models (car, human) need to certify: 150 certifies about a third of '
+                                    'car frames at about 1 frame/s; 0 (default) publishes them uncertified '
+                                    'at once (about 14 frames/s).', 0, 100000, 0),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
