@@ -86,9 +86,9 @@ class ShapeStar:
     way; the search only decides how fast it is found), ``sdp_fallback`` (False: when the
     search does not certify, return the candidate with the search's valid bound, not
     certified, instead of solving the SDP: bounded latency for live streams),
-    ``certify_evaluations`` (spectra allowed to the second search, started from the trivial
-    certificate, when the first one stalls: what ill-conditioned bases such as the shipped
-    exemplar models need; 0 disables it; ``time_limit_s`` bounds it too).
+    ``certify_evaluations`` (spectra allowed to the search started from the trivial
+    certificate, the one used for nearly collinear bases such as the shipped exemplar models,
+    see COLLINEAR_BASIS; 0: such bases are not searched; ``time_limit_s`` bounds it too).
     """
 
     name = 'shape_star'
@@ -224,16 +224,19 @@ class ShapeStar:
         reference = float(q[0])
         target = SEARCH_GAP_FRACTION * self.gap_tolerance
         deadline = time.perf_counter() + self.time_limit_s if self.time_limit_s > 0 else np.inf
-        searches = []
         if not self.collinear_basis:
-            # From the least-norm point of the face's affine set: a few spectra for
-            # well-conditioned bases; gives up early (the stall rule) on non-optimal candidates.
-            searches.append(dict())
-        if self.certify_evaluations > 0:
+            # From the least-norm point of the face's affine set: 7-20 spectra for
+            # well-conditioned bases; gives up early (the stall rule) on non-optimal candidates,
+            # which no start certifies (measured on 13 Sec. 7.1 problems: the other start,
+            # below, takes 10-20 spectra where this one takes 7-12, and certified none it missed).
+            searches = [dict()]
+        elif self.certify_evaluations > 0:
             # From the trivial certificate f >= 0 (relaxation.objective_gram_dual): close to the
             # certificate of a small-residual fit, what nearly collinear exemplar bases need.
-            searches.append(dict(max_evaluations=self.certify_evaluations, stall_check=False,
-                                 start=self.relaxation.objective_gram_dual(normalized)))
+            searches = [dict(max_evaluations=self.certify_evaluations, stall_check=False,
+                             start=self.relaxation.objective_gram_dual(normalized))]
+        else:
+            searches = []
         lower, evaluations = float('-inf'), 0
         for options in searches:
             found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target,
