@@ -10,7 +10,10 @@ measured in the same run, as medians and speed-up ratios.
 - Shape# at 70 % outliers with its certified final estimate, K = 5, N = 100, and on the shipped
   car model: the default (local first solve, one LM step per GNC iteration, the final estimate
   certified by the dual certificate search) against the paper's path (Shape* with SCS at every
-  GNC iteration, the reference). Targets: 50 ms and 100 ms.
+  GNC iteration, the reference). Targets: 50 ms and 100 ms. For the car also the search
+  alone (sdp_fallback=False) and the node's configuration (no search: certify_evaluations=0).
+- Shape* on car views without outliers (1 px), no target: the search from the trivial
+  certificate that nearly collinear bases get, without it, and the SCS path (1 s limit).
 
     PYTHONPATH=. .venv/bin/python bench/bench_camera_rate.py [--quick]
 
@@ -117,17 +120,54 @@ def bench_shape_sharp(trials: int, reference_trials: int) -> dict:
         fast.solve_problem(problems[0])
         rows = {'default (local GNC, certified at the end)':
                 _summarize([clocked(fast.solve_problem, p) for p in problems])}
-        if label == 'car model':   # the node's configuration: no SDP after a failed search
-            node = ShapeSharp(basis, noise_bound=noise_bound, sdp_fallback=False, **limits)
-            node.solve_problem(problems[0])
-            rows['default, sdp_fallback=False (the node)'] = _summarize(
-                [clocked(node.solve_problem, p) for p in problems])
+        if label == 'car model':
+            # the certificate search alone (no SDP after it), and the node's shipped configuration
+            for name, options in (('sdp_fallback=False (certificate search only)', dict(sdp_fallback=False)),
+                                  ('sdp_fallback=False, certify_evaluations=0 (the node)',
+                                   dict(sdp_fallback=False, certify_evaluations=0))):
+                variant = ShapeSharp(basis, noise_bound=noise_bound, **options, **limits)
+                variant.solve_problem(problems[0])
+                rows[name] = _summarize([clocked(variant.solve_problem, p) for p in problems])
         paper = ShapeSharp(basis, noise_bound=noise_bound, inner_solver='shape_star', certify_candidates=False,
                            **limits)
         rows['paper (Shape* with SCS at every iteration)'] = _summarize(
             [clocked(paper.solve_problem, p) for p in problems[:reference_trials]])
         results[label] = rows
     return results
+
+
+def bench_car_shape_star(trials: int) -> dict:
+    """Shape* on car views without outliers (1 px noise): no target in the issue, but the case
+    that shows what the certificate search does on a nearly collinear exemplar basis."""
+    model = load_model(resolve_share_path('config/models/car.yaml'))
+    rng = np.random.default_rng(807)
+    config = SceneConfig(camera='weak', rotation='road', noise_px=1.0)
+    problems = [ShapeProblem.create(s.keypoints, model.shapes, s.weights)
+                for s in (generate_scene(model, config, rng) for _ in range(trials + 1))]
+    rows = {}
+    for label, options in (('default (search from the trivial certificate)', dict(sdp_fallback=False)),
+                           ('certify_evaluations=0 (no search)', dict(sdp_fallback=False, certify_evaluations=0)),
+                           ('SCS path (certify_candidates=False, 1 s limit)',
+                            dict(certify_candidates=False, time_limit_s=CAR_SDP_TIME_LIMIT_S))):
+        solver = ShapeStar(model.shapes, **options)
+        solver.solve_problem(problems[0])
+        rows[label] = _summarize([clocked(solver.solve_problem, p) for p in problems[1:]])
+    return rows
+
+
+def judge(row: dict, target: float | None) -> str:
+    """A target is met when the median CPU time is within it and every estimate is certified
+    (the issue's targets all say "certified"); sets row['target_s'] and row['pass']."""
+    row['target_s'] = target
+    if target is None:
+        row['pass'] = None
+        return ''
+    fast, certified = row['cpu_s'] <= target, row['certified_rate'] == 1.0
+    row['pass'] = bool(fast and certified)
+    if row['pass']:
+        return 'PASS'
+    reasons = ([] if fast else [f'target {target * 1000:.0f} ms']) + ([] if certified else ['not all certified'])
+    return f"FAIL ({', '.join(reasons)})"
 
 
 def main(argv=None) -> int:
@@ -143,24 +183,27 @@ def main(argv=None) -> int:
         reference = rows['textbook cvxpy + SCS']
         for label, row in rows.items():
             row['speedup_vs_textbook_scs_cpu'] = reference['cpu_s'] / row['cpu_s'] if row['cpu_s'] else None
-            row['target_s'] = target if label.startswith('default') else None
-            row['pass'] = bool(row['cpu_s'] <= target) if label.startswith('default') else None
+            verdict = judge(row, target if label.startswith('default') else None)
             table.append([f'Shape* K={num_shapes}', label, f"{row['wall_s']:.3f}", f"{row['cpu_s']:.3f}",
                           '-' if row['certified_rate'] is None else f"{row['certified_rate']:.0%}",
-                          f"{row['speedup_vs_textbook_scs_cpu']:.1f}x",
-                          '' if row['pass'] is None else ('PASS' if row['pass'] else f'FAIL (target {target * 1000:.0f} ms)')])
+                          f"{row['speedup_vs_textbook_scs_cpu']:.1f}x", verdict])
         report['shape_star'][num_shapes] = rows
+    car = bench_car_shape_star(trials)
+    reference = car['SCS path (certify_candidates=False, 1 s limit)']
+    for label, row in car.items():
+        row['speedup_vs_scs_path_cpu'] = reference['cpu_s'] / row['cpu_s'] if row['cpu_s'] else None
+        table.append(['Shape* car, 1 px', label, f"{row['wall_s']:.3f}", f"{row['cpu_s']:.3f}",
+                      f"{row['certified_rate']:.0%}", f"{row['speedup_vs_scs_path_cpu']:.1f}x", '(no target)'])
+    report['shape_star']['car model, 1 px, no outliers'] = car
     sharp = bench_shape_sharp(trials, reference_trials=1 if args.quick else 2)
     for label, rows in sharp.items():
         target = SHAPE_SHARP_TARGETS_S[label]
         reference = rows['paper (Shape* with SCS at every iteration)']
         for name, row in rows.items():
             row['speedup_vs_paper_cpu'] = reference['cpu_s'] / row['cpu_s']
-            row['target_s'] = target if name.startswith('default') else None
-            row['pass'] = bool(row['cpu_s'] <= target) if name.startswith('default') else None
+            verdict = judge(row, target if name.startswith('default') else None)
             table.append([f'Shape# {label}', name, f"{row['wall_s']:.3f}", f"{row['cpu_s']:.3f}",
-                          f"{row['certified_rate']:.0%}", f"{row['speedup_vs_paper_cpu']:.1f}x",
-                          '' if row['pass'] is None else ('PASS' if row['pass'] else f'FAIL (target {target * 1000:.0f} ms)')])
+                          f"{row['certified_rate']:.0%}", f"{row['speedup_vs_paper_cpu']:.1f}x", verdict])
     report['shape_sharp'] = sharp
     print(format_table(['problem', 'path', 'wall s', 'CPU s', 'certified', 'speed-up', 'target (CPU)'], table))
     path = write_json(RESULTS_DIR / ('camera_rate_quick.json' if args.quick else 'camera_rate.json'), report)
