@@ -9,7 +9,7 @@ from shape_estimator.bilinear.baseline import linear_regression_svd
 from shape_estimator.bilinear.bounds import camera_box
 from shape_estimator.bilinear.local import alternate, fit_alpha, orthographic_camera
 from shape_estimator.bilinear.model import BilinearProblem
-from shape_estimator.bilinear.relaxation import Box, McCormickRelaxation, orthographic_possible
+from shape_estimator.bilinear.relaxation import Box, McCormickRelaxation, TighteningRound, orthographic_possible
 from shape_estimator.bilinear.solver import BilinearBnB
 from shape_estimator.bilinear.synthetic import sec61_errors, sec61_scene
 from shape_estimator.rotations import random_rotation, rotation_angle_deg
@@ -83,6 +83,49 @@ def test_relaxation_bounds_and_tightening_keep_the_true_point(norm, sequential):
             # and it does shrink the coefficient box
             assert np.mean(tightened.alpha_hi - tightened.alpha_lo) < 0.9
             assert relaxation.lower_bound(tightened, value * 1.5).bound <= value * (1 + 1e-9)
+
+
+@pytest.mark.parametrize('norm', ['l1', 'l2'])
+def test_shared_rounds_and_dual_tightening_keep_the_true_point(norm):
+    """Two threads sharing one TighteningRound (each rebuilding from the other's bounds), then
+    the round's multipliers re-evaluated over the shrunk box (dual_tighten), and a second
+    shared round warm-started from the first: the true point always stays in the box, the
+    re-evaluated multipliers shrink it further, and a mid-round check sees the current box."""
+    import threading
+    rng = np.random.default_rng(12)
+    for trial in range(2):
+        scene = sec61_scene(4, 25, 1.0, rng)
+        problem = _problem(scene, norm)
+        camera = problem.normalized_camera(scene.camera).ravel()
+        cutoff = problem.objective(camera, scene.alpha) * (1 + 1e-9)
+        relaxations = [McCormickRelaxation(problem) for _ in range(2)]
+        box = Box(camera - 0.5, camera + 0.5, np.zeros(4), np.ones(4))
+        bases, duals, checked = {}, {}, []
+
+        def contains(b):
+            return (np.all(b.camera_lo <= camera + 1e-9) and np.all(camera - 1e-9 <= b.camera_hi)
+                    and np.all(b.alpha_lo <= scene.alpha + 1e-9) and np.all(scene.alpha - 1e-9 <= b.alpha_hi))
+
+        for round_ in range(2):
+            work = TighteningRound(box, range(10), check_every=5,
+                                   check=lambda relaxation, b: checked.append(contains(b)) or False)
+            threads = [threading.Thread(target=relaxations[k].tighten, args=(box, cutoff, range(10)),
+                                        kwargs=dict(bases=bases, sequential=True, shared=work, duals=duals))
+                       for k in range(2)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            shared = work.snapshot()
+            assert shared is not None and contains(shared)
+            assert 0 < len(duals) <= 20
+            again = relaxations[0].dual_tighten(shared, cutoff, duals, passes=2)
+            assert again is not None and contains(again)
+            width = lambda b: b.camera_width.sum() + (b.alpha_hi - b.alpha_lo).sum()
+            assert width(again) <= width(shared) + 1e-12
+            box = again
+        assert checked and all(checked)
+        assert np.mean(box.alpha_hi - box.alpha_lo) < 0.5
 
 
 def test_relaxation_is_exact_for_a_point_box():

@@ -123,6 +123,92 @@ def orthographic_possible(box: Box) -> bool:
     return bool(dot_lo <= 0.0 <= dot_hi and diff_lo <= 0.0 <= diff_hi)
 
 
+def _bounds(box: Box) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the variables 0..5 (camera) and 6.. (alpha) of ``box``."""
+    return np.r_[box.camera_lo, box.alpha_lo], np.r_[box.camera_hi, box.alpha_hi]
+
+
+class TighteningRound:
+    """One round of bound tightening over ``box``, shared by the threads that run it: the
+    (variable, sign) LPs are handed out in order (min then max of each of ``variables``),
+    every proven bound is intersected into the shared box at once, and each thread's
+    Gauss-Seidel rebuild reads that box, so the threads see each other's bounds within the
+    round. Every bound is valid for all the points of ``box`` with objective <= its LP's
+    cutoff, so the intersection is valid for all the points with objective <= the smallest
+    cutoff. ``check`` (callable(relaxation, box) -> True to stop) is run, by the thread that
+    completed it, after every ``check_every``-th LP (0 = never): the search bounds the
+    current box there and ends the round once that closes the gap."""
+
+    def __init__(self, box: Box, variables, check_every: int = 0, check=None):
+        self.box = box.copy()
+        self.start_lo, self.start_hi = _bounds(box)
+        self.tasks = [(int(v), sign) for v in variables for sign in (1.0, -1.0)]
+        self.check_every = int(check_every) if check is not None else 0
+        self.check = check
+        self._lock = threading.Lock()
+        self._position = 0
+        self._completed = 0
+        self._due = 0
+        self.empty = False
+        self.stopped = False
+        self.checks = 0
+
+    def next_task(self):
+        with self._lock:
+            if self.stopped or self.empty or self._position >= len(self.tasks):
+                return None
+            task = self.tasks[self._position]
+            self._position += 1
+            return task
+
+    def publish(self, variable: int, sign: float, value: float) -> bool:
+        """Intersect the bound sign * x_variable >= value; False when the box became empty."""
+        with self._lock:
+            box = self.box
+            if variable < 6:
+                if sign > 0:
+                    box.camera_lo[variable] = max(box.camera_lo[variable], value)
+                else:
+                    box.camera_hi[variable] = min(box.camera_hi[variable], -value)
+            else:
+                i = variable - 6
+                if sign > 0:
+                    box.alpha_lo[i] = max(box.alpha_lo[i], value)
+                else:
+                    box.alpha_hi[i] = min(box.alpha_hi[i], -value)
+            if box.is_empty():
+                self.empty = True
+            self._completed += 1
+            if self.check_every and self._completed % self.check_every == 0:
+                self._due += 1
+            return not self.empty
+
+    def prove_empty(self):
+        with self._lock:
+            self.empty = True
+
+    def check_due(self) -> bool:
+        with self._lock:
+            if self._due and not self.stopped and not self.empty:
+                self._due -= 1
+                return True
+            return False
+
+    def run_check(self, relaxation: 'McCormickRelaxation'):
+        box = self.snapshot()
+        if box is None:
+            return
+        self.checks += 1
+        if self.check(relaxation, box):
+            with self._lock:
+                self.stopped = True
+
+    def snapshot(self) -> Box | None:
+        """A copy of the current box (None once it is proven empty)."""
+        with self._lock:
+            return None if self.empty else self.box.copy()
+
+
 @dataclass
 class RelaxationResult:
     bound: float              # safe lower bound (normalized units); inf when the box holds nothing <= cutoff
@@ -269,6 +355,7 @@ class McCormickRelaxation:
             self.quadratic[self.i_residual:] = 2.0 * omega
         self._highs = None
         self._basis = None
+        self._lp_arrays = None
         self.solves = 0
         self.iterations = 0       # simplex iterations (L1)
         self.lp_seconds = 0.0     # thread CPU seconds in HiGHS (L1)
@@ -428,17 +515,19 @@ class McCormickRelaxation:
             return self._solve_lp(self.cost, basis)
         return self._solve_qp()
 
-    def _lp(self, cost):
+    def _pass_model(self, highs, cost):
         import highspy
-        lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = self.num_vars, self.num_rows
-        lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, self.col_lo, self.col_hi
-        lp.row_lower_, lp.row_upper_ = self.row_lo, self.row_hi
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = self.matrix.indptr
-        lp.a_matrix_.index_ = self.matrix.indices
-        lp.a_matrix_.value_ = self.matrix.data
-        return lp
+        """Load the LP (current box) into ``highs`` from the arrays directly (building a
+        highspy.HighsLp object first costs several times more per rebuild)."""
+        if self._lp_arrays is None:
+            self._lp_arrays = (self.matrix.indptr.astype(np.int32), self.matrix.indices.astype(np.int32),
+                               np.zeros(self.num_vars, dtype=np.int32))      # all continuous
+        start, index, integrality = self._lp_arrays
+        status = highs.passModel(self.num_vars, self.num_rows, int(self.matrix.nnz), 1, 1, 0.0,
+                                 np.asarray(cost, dtype=float), self.col_lo, self.col_hi, self.row_lo, self.row_hi,
+                                 start, index, self.matrix.data, integrality)
+        if status != highspy.HighsStatus.kOk:
+            raise RuntimeError(f'HiGHS rejected the relaxation LP: {status}')
 
     def _highs_instance(self):
         if self._highs is None:
@@ -473,7 +562,7 @@ class McCormickRelaxation:
 
     def _solve_lp(self, cost, basis=None) -> RelaxationResult:
         highs = self._highs_instance()
-        highs.passModel(self._lp(cost))
+        self._pass_model(highs, cost)
         if basis is not None:
             highs.setBasis(basis)
         status = self._run_highs()
@@ -553,69 +642,137 @@ class McCormickRelaxation:
 
     # ------------------------------------------------------------------ box tightening
     def tighten(self, box: Box, cutoff: float, variables, basis=None, deadline: float = INF,
-                bases: dict | None = None, sequential: bool = False) -> Box | None:
+                bases: dict | None = None, sequential: bool = False,
+                shared: 'TighteningRound | None' = None, duals: dict | None = None) -> Box | None:
         """Optimality-based bound tightening of the boxes Q_a and Q_alpha of eq. (3): for each
         camera entry q < 6 and coefficient 6 + i in ``variables``, minimize and maximize it over
         the relaxation of ``box`` restricted to objective <= cutoff. Each new bound is the safe
         bound of its LP (L1) or SOCP (L2), so no point of the box with objective <= cutoff is
-        lost. With ``sequential`` (Gauss-Seidel) every bound that moves by more than 1 % of the
-        variable's width is written into the envelopes before the next LP, which is still a
-        relaxation of the same points (they all lie in the tightened box), so later LPs in the
-        same round see tighter envelopes: at m = 20, N = 100 this needs about 40 % fewer LPs
-        than taking every extreme over the starting relaxation (Jacobi). Stops early (keeping what it
-        has, which is still valid) at ``deadline`` (time.perf_counter()). ``bases`` maps
-        (variable, sign) to the optimal HiGHS basis of the same LP for a related box (the
-        parent's): each LP starts from it, which cuts the simplex iterations several-fold, and
-        the dict is updated with this box's bases for the children. Returns the tightened box,
-        or None when the relaxation proves that no such point exists."""
-        self.set_box(box, cutoff)
-        tightened = box.copy()
+        lost. With ``sequential`` (Gauss-Seidel) the envelopes are rebuilt from the tightened
+        box before an LP whenever some bound has moved by more than 1 % of its variable's width
+        since they were last built; that is still a relaxation of the same points (they all lie
+        in the tightened box), so later LPs in the same round see tighter envelopes: at m = 20,
+        N = 100 this needs about 40 % fewer LPs than taking every extreme over the starting
+        relaxation (Jacobi). Stops early (keeping what it has, which is still valid) at
+        ``deadline`` (time.perf_counter()). ``bases`` maps (variable, sign) to the optimal HiGHS
+        basis of the same LP for a related box (the parent's, or the previous round's): each LP
+        starts from it, which cuts the simplex iterations several-fold, and the dict is updated
+        with this box's bases. ``shared`` (a :class:`TighteningRound` over ``box``, whose tasks
+        and box several threads share) hands out the LPs and collects the bounds; without it
+        the round is private. ``duals`` (a dict) receives each LP's row duals under (variable,
+        sign), for :meth:`dual_tighten`. Returns the tightened box, or None when the relaxation
+        proves that no such point exists."""
+        work = shared if shared is not None else TighteningRound(box, variables)
+        model = work.snapshot()
+        if model is None:
+            return None
+        self.set_box(model, cutoff)
         if self.norm == 'l1':
             highs = self._highs_instance()
-            highs.passModel(self._lp(np.zeros(self.num_vars)))
+            self._pass_model(highs, np.zeros(self.num_vars))
             if basis is not None:
                 highs.setBasis(basis)
         all_columns = np.arange(self.num_vars, dtype=np.int32)
-        columns = np.array([self.i_camera + v if v < 6 else self.i_alpha + v - 6 for v in variables], dtype=int)
-        lows = np.array([box.camera_lo[v] if v < 6 else box.alpha_lo[v - 6] for v in variables])
-        highs_ = np.array([box.camera_hi[v] if v < 6 else box.alpha_hi[v - 6] for v in variables])
-        # filtering (Gleixner et al. 2017): every solution met here is feasible for all these
-        # LPs; once one has x_v at a bound, that bound cannot be tightened and its LP is skipped
-        seen_lo, seen_hi = np.full(len(columns), INF), np.full(len(columns), -INF)
-        slack = 1e-9 * np.maximum(highs_ - lows, 1e-300)
-        for position, (variable, column) in enumerate(zip(variables, columns)):
-            for sign in (1.0, -1.0):
-                if time.perf_counter() > deadline:
-                    break
-                if (sign > 0 and seen_lo[position] <= lows[position] + slack[position]) or \
-                        (sign < 0 and seen_hi[position] >= highs_[position] - slack[position]):
+        count = 6 + self.m
+        columns = np.r_[self.i_camera + np.arange(6), self.i_alpha + np.arange(self.m)]
+        threshold = 1e-2 * np.maximum(work.start_hi - work.start_lo, 1e-300)
+        slack = 1e-9 * np.maximum(work.start_hi - work.start_lo, 1e-300)
+        # filtering (Gleixner et al. 2017): every solution met is feasible for all the LPs over
+        # the current envelopes; once one has x_v at a bound, that bound cannot be tightened
+        # and its LP is skipped
+        seen_lo, seen_hi = np.full(count, INF), np.full(count, -INF)
+        rebuild = False
+        while time.perf_counter() <= deadline:
+            task = work.next_task()
+            if task is None:
+                break
+            variable, sign = task
+            if sequential or rebuild:
+                current = work.snapshot()
+                if current is None:
+                    return None
+                low, high = _bounds(current)
+                model_low, model_high = _bounds(model)
+                if rebuild or np.any(low - model_low > threshold) or np.any(model_high - high > threshold):
+                    # Gauss-Seidel: the next LPs see the tighter envelopes (still a valid
+                    # relaxation of the points of ``box`` with objective <= cutoff)
+                    model = current
+                    self.set_box(model, cutoff)
+                    if self.norm == 'l1':
+                        current_basis = highs.getBasis()
+                        self._pass_model(highs, np.zeros(self.num_vars))
+                        highs.setBasis(current_basis)
+                    seen_lo, seen_hi = np.full(count, INF), np.full(count, -INF)
+                    rebuild = False
+            model_low, model_high = _bounds(model)
+            if (sign > 0 and seen_lo[variable] <= model_low[variable] + slack[variable]) or \
+                    (sign < 0 and seen_hi[variable] >= model_high[variable] - slack[variable]):
+                continue
+            column = columns[variable]
+            cost = np.zeros(self.num_vars)
+            cost[column] = sign
+            if self.norm == 'l1':
+                highs.changeColsCost(self.num_vars, all_columns, cost)
+                if bases is not None and (variable, sign) in bases:
+                    highs.setBasis(bases[(variable, sign)])
+                status = self._run_highs(deadline)
+                if status == 'infeasible':
+                    work.prove_empty()
+                    return None
+                if status != 'optimal':
                     continue
+                solution = highs.getSolution()
+                row_dual = np.asarray(solution.row_dual)
+                value = self.safe_bound(cost, row_dual)
+                point = np.asarray(solution.col_value)[columns]
+                if bases is not None:
+                    bases[(variable, sign)] = highs.getBasis()
+            else:
+                value, point, row_dual = self._socp_extreme(cost, cutoff, columns)
+                if value == INF:
+                    work.prove_empty()
+                    return None
+            if duals is not None and row_dual is not None and np.isfinite(value):
+                duals[(variable, sign)] = row_dual
+            if point is not None:
+                seen_lo, seen_hi = np.minimum(seen_lo, point), np.maximum(seen_hi, point)
+            if not np.isfinite(value):
+                continue
+            # value is a safe lower bound of sign * x over the relaxation
+            if not work.publish(variable, sign, value):
+                return None
+            if work.check_due():
+                # the round's owner bounds the current box (this relaxation's model is
+                # overwritten, so it is rebuilt before the next LP)
+                work.run_check(self)
+                rebuild = True
+        return work.snapshot()
+
+    def dual_tighten(self, box: Box, cutoff: float, duals: dict, passes: int = 2) -> Box | None:
+        """Bound tightening without solving anything: each stored dual vector of a tightening
+        LP (:meth:`tighten`'s ``duals``, from the same box or a larger one) is re-evaluated as
+        the safe bound of its variable over the relaxation of the *current* box. Weak duality
+        holds for any multipliers, so these bounds are valid for the points of ``box`` with
+        objective <= cutoff, whatever box the multipliers came from; and because the box has
+        shrunk since they were optimal (other variables' bounds, tighter envelopes), they are
+        tighter than the LP values were. Gauss-Seidel over the variables, ``passes`` times. On
+        the Sec. 6.1 data (m = 20, N = 100) after the second root round one pass shrinks the
+        ranges by about a quarter and a second by 4 % more, at the cost of about one LP
+        for all 52 bounds. Returns None when the box is proven empty."""
+        tightened = box.copy()
+        keys = sorted(duals)
+        ball = cutoff - self.objective_offset if self.norm == 'l2' else None
+        if ball is not None and ball <= 0:
+            return None
+        for _ in range(passes):
+            for variable, sign in keys:
+                self.set_box(tightened, cutoff)
+                column = self.i_camera + variable if variable < 6 else self.i_alpha + variable - 6
                 cost = np.zeros(self.num_vars)
                 cost[column] = sign
-                if self.norm == 'l1':
-                    highs.changeColsCost(self.num_vars, all_columns, cost)
-                    if bases is not None and (variable, sign) in bases:
-                        highs.setBasis(bases[(variable, sign)])
-                    status = self._run_highs(deadline)
-                    if status == 'infeasible':
-                        return None
-                    if status != 'optimal':
-                        continue
-                    solution = highs.getSolution()
-                    value = self.safe_bound(cost, np.asarray(solution.row_dual))
-                    point = np.asarray(solution.col_value)[columns]
-                    if bases is not None:
-                        bases[(variable, sign)] = highs.getBasis()
-                else:
-                    value, point = self._socp_extreme(cost, cutoff, columns)
-                    if value == INF:
-                        return None
-                if point is not None:
-                    seen_lo, seen_hi = np.minimum(seen_lo, point), np.maximum(seen_hi, point)
+                value = self.safe_bound(cost, duals[(variable, sign)], ball=ball)
                 if not np.isfinite(value):
                     continue
-                # value is a safe lower bound of sign * x over the relaxation
-                before = tightened.camera_width.sum() + (tightened.alpha_hi - tightened.alpha_lo).sum()
                 if variable < 6:
                     if sign > 0:
                         tightened.camera_lo[variable] = max(tightened.camera_lo[variable], value)
@@ -627,22 +784,8 @@ class McCormickRelaxation:
                         tightened.alpha_lo[i] = max(tightened.alpha_lo[i], value)
                     else:
                         tightened.alpha_hi[i] = min(tightened.alpha_hi[i], -value)
-                if sequential:
-                    after = tightened.camera_width.sum() + (tightened.alpha_hi - tightened.alpha_lo).sum()
-                    width = (highs_[position] - lows[position])
-                    if before - after > 1e-2 * width:
-                        # Gauss-Seidel: the next LPs see the tighter envelopes (still a valid
-                        # relaxation of the points of ``box`` with objective <= cutoff)
-                        if tightened.is_empty():
-                            return None
-                        self.set_box(tightened, cutoff)
-                        if self.norm == 'l1':
-                            current = highs.getBasis()
-                            highs.passModel(self._lp(cost))
-                            highs.setBasis(current)
-                        seen_lo, seen_hi = np.full(len(columns), INF), np.full(len(columns), -INF)
-        if tightened.is_empty():
-            return None
+                if tightened.is_empty():
+                    return None
         return tightened
 
     def _socp_extreme(self, cost, cutoff, columns):
@@ -650,13 +793,14 @@ class McCormickRelaxation:
         the solution's values in ``columns`` (None if unusable)."""
         ball = cutoff - self.objective_offset
         if ball <= 0:
-            return INF, None
+            return INF, None, None
         solution = self._solve_clarabel(cost, False, ball)
         status = str(solution.status)
         if 'Infeasible' in status and 'Almost' not in status:
-            return INF, None
+            return INF, None, None
         z, x = np.asarray(solution.z), np.asarray(solution.x)
         if not np.all(np.isfinite(z)):
-            return -INF, None
+            return -INF, None, None
         point = x[columns] if status == 'Solved' and np.all(np.isfinite(x)) else None
-        return self.safe_bound(cost, self._generic_duals(z), ball=ball), point
+        row_dual = self._generic_duals(z)
+        return self.safe_bound(cost, row_dual, ball=ball), point, row_dual

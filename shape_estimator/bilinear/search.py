@@ -14,10 +14,17 @@ it comes close to the incumbent (Sec. 4.3).
 
 The root box (the data box of :mod:`.bounds`) is tightened for up to ``root_tighten_rounds``
 rounds (Gauss-Seidel, see ``McCormickRelaxation.tighten``) and bounded after each; the rounds
-stop when that bound closes the gap or a round shrinks the box by less than 10 %. On the
-Sec. 6.1 data with m = 20, N = 100 most problems are certified at the root, with no branching:
-a round contracts every range by about a half, about as much as a bisection of the box and
-a tightening pass of each child do together.
+stop when that bound closes the gap or a round shrinks the box by less than 10 %. The worker
+threads share each root round (``TighteningRound``): they take its LPs in turn and rebuild
+their envelopes from the common box, so each sees the other's bounds at once (with a static
+split of the variables each half saw only its own, and the problems took 1-3 rounds more).
+After a round the multipliers of its LPs are re-evaluated over the box they shrank
+(``McCormickRelaxation.dual_tighten``: valid by weak duality, no LP solved), which shrinks the
+ranges by about a quarter more; once the root's gap is within ``root_check_gap`` epsilons the
+next round is bounded ``root_checks`` times in its course and ends as soon as the gap closes.
+On the Sec. 6.1 data with m = 20, N = 100 most problems are certified at the root, with no
+branching: a round contracts every range by a factor of 2-4, about as much as a bisection of
+the box and a tightening pass of each child do together.
 
 Validity of the global lower bound L = min(U, min over open boxes of their bounds): every box
 the search dropped had a bound >= the incumbent at that time (>= U now), or was proven to hold
@@ -43,7 +50,7 @@ import numpy as np
 from ..certificate import relative_gap
 from .local import LocalPoint, fit_alpha, improve, orthographic_camera
 from .model import BilinearProblem
-from .relaxation import Box, McCormickRelaxation, orthographic_possible
+from .relaxation import Box, McCormickRelaxation, TighteningRound, orthographic_possible
 
 
 @dataclass
@@ -58,6 +65,9 @@ class SearchSettings:
     tighten_camera: bool = True     # ... of the camera entries too (else only alpha) below the root
     root_tighten_rounds: int = 8    # at most; stopped once the root's bound closes the gap
     root_shrink: float = 0.9        # ... stopped once a round keeps more than this fraction of the widths
+    root_check_gap: float = 10.0    # once the root's gap is below this many epsilons, a round is
+    root_checks: int = 4            # ... bounded this many times in its course (ended once the gap closes)
+    dual_passes: int = 2            # after each root round: passes of re-evaluating its LPs' multipliers
     sequential: bool = True         # Gauss-Seidel tightening: each new bound enters the next LPs
     workers: int = 2                # threads: the two children of a box are bounded in parallel
 
@@ -173,48 +183,72 @@ class BranchAndBound:
 
         pool = ThreadPoolExecutor(len(self.relaxations)) if len(self.relaxations) > 1 else None
 
-        def tighten_root(box: Box, variables):
-            """One round over all variables, split between the workers; the bounds they prove
-            over the same box are all valid, so they are intersected."""
+        root_check = {'basis': None, 'bound': -np.inf}
+
+        def check(relaxation: McCormickRelaxation, box: Box) -> bool:
+            """Bound the root box in the middle of a round (its point is offered as an upper
+            bound); True (end the round) once that closes the gap."""
+            result = relaxation.lower_bound(box, self.best.objective, root_check['basis'])
+            if result.basis is not None:
+                root_check['basis'] = result.basis
+            if result.camera is not None:
+                candidate = self._candidate(result.camera, result.alpha)
+                self._offer(candidate, refine=candidate.objective < self.best.objective)
+            # the round's box only shrinks after this, so the bound holds for the final box too
+            root_check['bound'] = max(root_check['bound'], result.bound)
+            return gap(result.bound) <= settings.epsilon
+
+        def tighten_root(box: Box, variables, check_every: int):
+            """One round over all variables. The workers share the round (TighteningRound): they
+            take the LPs in turn and each sees the others' bounds (Gauss-Seidel across threads);
+            every ``check_every`` LPs the box is bounded and the round ends if that closes the gap."""
+            work = TighteningRound(box, variables, check_every, check)
+            cutoff = self.best.objective
+
+            def run(k):
+                return self.relaxations[k].tighten(box, cutoff, variables, deadline=deadline, bases=root_bases,
+                                                   sequential=settings.sequential, shared=work, duals=root_duals)
             if pool is None:
-                return self.relaxations[0].tighten(box, self.best.objective, variables, deadline=deadline,
-                                                   bases=root_bases, sequential=settings.sequential)
-            shares = [variables[k::len(self.relaxations)] for k in range(len(self.relaxations))]
-            results = list(pool.map(lambda k: self.relaxations[k].tighten(
-                box, self.best.objective, shares[k], deadline=deadline, bases=root_bases,
-                sequential=settings.sequential), range(len(shares))))
-            if any(result is None for result in results):
-                return None
-            merged = box.copy()
-            for result in results:
-                merged.camera_lo = np.maximum(merged.camera_lo, result.camera_lo)
-                merged.camera_hi = np.minimum(merged.camera_hi, result.camera_hi)
-                merged.alpha_lo = np.maximum(merged.alpha_lo, result.alpha_lo)
-                merged.alpha_hi = np.minimum(merged.alpha_hi, result.alpha_hi)
-            return None if merged.is_empty() else merged
+                run(0)
+            else:
+                list(pool.map(run, range(len(self.relaxations))))
+            tightened = work.snapshot()
+            if tightened is not None and settings.dual_passes > 0 and not work.stopped:
+                # the round's multipliers re-evaluated over the box they shrank (free bounds)
+                tightened = self.relaxations[0].dual_tighten(tightened, cutoff, root_duals, settings.dual_passes)
+            return tightened, work.stopped
 
         # root: rounds of tightening shrink the data box before any branching; after each round
         # the box is bounded (one relaxation), and the rounds stop once that closes the gap
         root_box = box
         root_bases = {}
+        root_duals = {}
         root = None
         tic = time.perf_counter()
         if settings.tighten:
+            check_every = 0
             for _ in range(max(settings.root_tighten_rounds, 1)):
                 before = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
-                tightened = tighten_root(root_box, self.variables)
+                tightened, _ = tighten_root(root_box, self.variables, check_every)
                 if tightened is None:
                     root_box = None
                     break
                 root_box = tightened
                 after = root_box.camera_width.sum() + (root_box.alpha_hi - root_box.alpha_lo).sum()
                 timings['tighten'] += time.perf_counter() - tic
-                root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases)
+                # the bounds of the earlier, larger root boxes (and of the checks) hold here too
+                root = process(root_box, root_check['bound'], root_check['basis'], 0, tighten=False,
+                               bases=root_bases)
                 tic = time.perf_counter()
                 if root is None or gap(root.bound) <= settings.epsilon:
                     break
+                root_check['bound'] = root.bound
                 if after > settings.root_shrink * before or time.perf_counter() > deadline:
                     break
+                root_check['basis'] = root.basis
+                # bound in the middle of the next round once the gap is within a few rounds' reach
+                if gap(root.bound) <= settings.root_check_gap * settings.epsilon:
+                    check_every = max(1, (2 * len(self.variables)) // max(settings.root_checks, 1))
         timings['tighten'] += time.perf_counter() - tic
         if root_box is not None and root is None and not settings.tighten:
             root = process(root_box, -np.inf, None, 0, tighten=False, bases=root_bases)
