@@ -271,13 +271,15 @@ def test_l1_is_robust_to_outliers():
 
 
 def test_missing_keypoints_are_dropped():
-    """Weight 0 removes a keypoint: corrupting it changes nothing."""
+    """Weight 0 removes a keypoint: corrupting it changes nothing. (One worker thread: with two
+    the order in which they share the root's LPs varies from run to run, and so does the
+    incumbent, within epsilon.)"""
     scene = sec61_scene(3, 24, 0.5, np.random.default_rng(10))
     weights = np.ones(24)
     weights[[2, 11]] = 0.0
     corrupted = scene.keypoints.copy()
     corrupted[[2, 11]] += 1e3
-    solver = BilinearBnB(scene.exemplars, norm='l1', orthographic=False)
+    solver = BilinearBnB(scene.exemplars, norm='l1', orthographic=False, workers=1)
     clean = solver.solve(scene.keypoints, weights)
     dirty = solver.solve(corrupted, weights)
     assert dirty.certificate.certified
