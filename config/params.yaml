@@ -38,6 +38,7 @@
 
     # Online behaviour.
     queue_depth: 1              # frames waiting for the solver; the oldest is dropped when full
+    solver_processes: 2         # worker processes solving frames in parallel (one per core); 0: in the node
     max_detections: 32          # messages with more detections are rejected
     max_pixel_coordinate: 100000.0
 

@@ -3,13 +3,16 @@
 Wiring only: msg_adapters turn messages into frames and results into messages,
 shape_estimator.pipeline does the estimation. The subscription callback converts and
 enqueues (a bounded deque of ``queue_depth`` that keeps the newest frames and counts what it
-drops); one worker thread solves, so the executor is never blocked by a solve. Parameters
-are validated in an on-set-parameters callback that builds the new pipeline before
+drops); one worker thread solves, so the executor is never blocked by a solve. With
+``solver_processes`` > 0 that thread hands frames to as many worker processes
+(shape_estimator.parallel) and publishes their results in arrival order of the frames.
+Parameters are validated in an on-set-parameters callback that builds the new pipeline before
 accepting; the worker picks it up at its next frame. See README.md, "The ROS 2 node".
 """
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import sys
 import threading
 import time
@@ -33,6 +36,7 @@ from msg_adapters.camera_info import intrinsics_from_camera_info
 from msg_adapters.keypoints import INPUT_TYPES, frame_from_message, message_type, stamp_to_ns
 from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import DetectionError
+from shape_estimator.parallel import ProcessPool
 from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, EstimationPipeline, PipelineConfig,
                                       load_models)
 from shape_estimator.problem import ProblemError
@@ -91,6 +95,9 @@ PARAMETERS = {
                                       'determines the unknowns, max(3, ceil((K + 5) / 2)).', 0, 10000, 0),
     'coefficient_output': _plain(f'Published coefficients: {" or ".join(COEFFICIENT_OUTPUTS)}.', 'normalized'),
     'queue_depth': _integer('Frames waiting for the solver; when full the oldest is dropped.', 1, 1000, 1),
+    'solver_processes': _integer('Worker processes that solve frames in parallel (results are published in '
+                                 'the order the frames came); 0 = solve in the node process. The solvers hold '
+                                 'the GIL, so threads would not help: one process per core.', 0, 64, 2, True),
     'max_detections': _integer('Messages with more detections are rejected.', 1, 10000, 32),
     'max_pixel_coordinate': _floating('Keypoints with |u| or |v| above this (pixels) are rejected.', 1.0, 1e12, 1e5),
     'fx': _floating('Focal length x (pixels); fx, fy > 0 enable metric poses without CameraInfo.', 0.0, 1e7, 0.0),
@@ -172,6 +179,11 @@ class ShapeEstimatorNode(Node):
             raise ProblemError('input_qos', f'must be one of {INPUT_QOS}, got {self._values["input_qos"]!r}')
         self._camera_intrinsics = None                            # from CameraInfo, when subscribed
         self._pipeline = self._build_pipeline(self._values, None)
+        # Worker processes start before the subscription exists: no input waits for them.
+        self._pool = None
+        if self._values['solver_processes'] > 0:
+            self._pool = ProcessPool(self._values['solver_processes'])
+            self._pool.warm_up()
         self._lock = threading.Condition()                        # guards the queue and the pipeline swap
         self._frames = collections.deque(maxlen=self._values['queue_depth'])
         self._publish_lock = threading.Lock()
@@ -193,7 +205,8 @@ class ShapeEstimatorNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # SIGINT/SIGTERM shut the context down: stop publishing and solving at once.
         self.context.on_shutdown(self._stop.set)
-        self._worker = threading.Thread(target=self._work, name='shape_estimator_worker', daemon=True)
+        work = self._work if self._pool is None else self._work_in_processes
+        self._worker = threading.Thread(target=work, name='shape_estimator_worker', daemon=True)
         self._worker.start()
         self.get_logger().info(
             f'{self._input_type} on {self._subscription.topic_name}, solver {self._values["solver"]}, '
@@ -310,6 +323,43 @@ class ShapeEstimatorNode(Node):
                 self.get_logger().error(f'frame failed: {type(error).__name__}: {error}',
                                         throttle_duration_sec=values['log_throttle_s'])
 
+    def _work_in_processes(self):
+        """Keep up to solver_processes frames in the worker processes; publish the oldest as soon
+        as it is done (frames stay in order: a consumer sees increasing stamps)."""
+        in_flight = collections.deque()      # (future, pending, pipeline, values), oldest first
+
+        def wake(_future):
+            with self._lock:
+                self._lock.notify_all()
+
+        while True:
+            with self._lock:
+                while not (self._stop.is_set() or (in_flight and in_flight[0][0].done())
+                           or (self._frames and len(in_flight) < self._pool.processes)):
+                    self._lock.wait(0.2)
+                if self._stop.is_set():
+                    break
+                while self._frames and len(in_flight) < self._pool.processes:
+                    pending, pipeline, values = self._frames.popleft(), self._pipeline, self._values
+                    future = self._pool.submit(pipeline, pending.frame, values['debug_solve_delay_s'])
+                    in_flight.append((future, pending, pipeline, values))
+                    future.add_done_callback(wake)
+            while in_flight and in_flight[0][0].done():
+                future, pending, pipeline, values = in_flight.popleft()
+                try:
+                    self._publish_result(future.result(), pending, pipeline, values)
+                except concurrent.futures.process.BrokenProcessPool as error:
+                    self.get_logger().error(f'a solver process died ({error}); starting new ones')
+                    for other in in_flight:
+                        other[0].cancel()
+                    in_flight.clear()
+                    self._pool.restart()
+                except Exception as error:   # keep serving; the next frame may be fine
+                    self.get_logger().error(f'frame failed: {type(error).__name__}: {error}',
+                                            throttle_duration_sec=values['log_throttle_s'])
+        for future, *_ in in_flight:
+            future.cancel()
+
     def _publish_result(self, result, pending: PendingFrame, pipeline: EstimationPipeline, values):
         stamp_ns = pending.stamp_ns
         errors = [r for r in result.results if not r.ok]
@@ -363,6 +413,9 @@ class ShapeEstimatorNode(Node):
             self._lock.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout_s)
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     def destroy_node(self):
         self.stop()

@@ -2,6 +2,7 @@
 subscribers. Ground truth from shape_estimator.synth; each input type; OK / WARN / ERROR;
 parameter changes through the parameter service; malformed messages; clean shutdown."""
 import math
+import os
 import signal
 import time
 
@@ -17,7 +18,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from msg_adapters.camera_info import camera_info_from_intrinsics
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import float32_multi_array_from_frame, point_cloud2_from_frame, polygon_stamped_from_frame
-from ros_testing import REPO_ROOT, NodeProcess, TestPeer
+from ros_testing import REPO_ROOT, NodeProcess, TestPeer, wait_until
 from shape_estimator.detections import Detection, Frame
 from shape_estimator.models import BasisModel, load_model, save_model
 from shape_estimator.rotations import rotation_angle_deg
@@ -359,6 +360,54 @@ def test_polygon_stamped_image_plane_then_metric_from_camera_info(polygon_node):
     assert certificates.status[0].level == ERROR and 'polygon.points: is empty' in certificates.status[0].message
     certificates, *_ = polygon_node.send(message)
     assert certificates.status[0].level == OK
+
+
+# ------------------------------------------------------------------ solver processes
+def _children(pid: int) -> list[int]:
+    with open(f'/proc/{pid}/task/{pid}/children') as handle:
+        return [int(child) for child in handle.read().split()]
+
+
+@pytest.fixture(scope='module')
+def process_node(peer, model_files):
+    estimator = Estimator(peer, 'estimator_processes', PolygonStamped, dict(
+        input_type='polygon_stamped', categories=['toy'], model_files=[model_files['toy']], default_category='toy',
+        noise_bound=3.0, solver_processes=2, queue_depth=10))
+    yield estimator
+    estimator.process.close()
+
+
+def test_solver_processes_answer_a_burst_in_order_and_take_parameter_changes(process_node):
+    assert len(_children(process_node.process.pid)) >= 2     # the workers (the spawn helper may add one)
+    scenes = [weak_scene(TOY, 40 + i) for i in range(6)]
+    before = len(process_node.certificates)
+    for stamp, scene in enumerate(scenes, start=1):   # a burst: both workers busy, frames queued
+        process_node.input.publish(polygon_stamped_from_frame(Frame(stamp * 10 ** 9, 'cam', [detection(scene, 'toy')])))
+    try:
+        certificates = process_node.certificates.wait_for(before + len(scenes), TIMEOUT_S)[before:]
+        poses = process_node.poses.wait_for(before + len(scenes), TIMEOUT_S)[before:]
+        coefficients = process_node.coefficients.wait_for(before + len(scenes), TIMEOUT_S)[before:]
+    except TimeoutError as error:
+        raise AssertionError(f'{error}; node log:\n{process_node.process.log()}') from None
+    assert [c.header.stamp.sec for c in certificates] == [1, 2, 3, 4, 5, 6]     # published in order
+    for certificate, pose, coefficient, scene in zip(certificates, poses, coefficients, scenes):
+        assert certificate.status[0].level == OK, certificate.status[0].message
+        assert status_values(certificate.status[0])['certified'] == 'true'
+        assert_matches_weak_truth(pose, coefficient, 0, scene)
+    # A parameter change reaches the workers from the next frame.
+    assert [r.successful for r in process_node.set(gap_tolerance=1e-12)] == [True]
+    certificates, poses, coefficients, _ = process_node.send(
+        polygon_stamped_from_frame(Frame(7 * 10 ** 9, 'cam', [detection(scenes[0], 'toy')])))
+    assert certificates.status[0].level == WARN and 'exceeds' in certificates.status[0].message
+    assert_matches_weak_truth(poses, coefficients, 0, scenes[0])
+
+
+def test_solver_processes_stop_with_the_node(process_node):
+    children = _children(process_node.process.pid)
+    assert_node_stops_cleanly(process_node, signal.SIGINT)
+    # the workers and multiprocessing's resource tracker exit with the node (give them a moment)
+    assert wait_until(lambda: not [child for child in children if os.path.exists(f'/proc/{child}')], 10.0), \
+        [open(f'/proc/{child}/cmdline').read() for child in children if os.path.exists(f'/proc/{child}')]
 
 
 # ------------------------------------------------------------------ start-up errors

@@ -6,12 +6,13 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PolygonStamped
 
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import polygon_stamped_from_frame
-from ros_testing import NodeProcess, TestPeer, rss_bytes
+from ros_testing import DEFAULT_PARAMS, NodeProcess, TestPeer, rss_bytes
 from shape_estimator.detections import Detection, Frame
 from shape_estimator.models import BasisModel, save_model
 from shape_estimator.synth import SceneConfig, generate_scene
@@ -21,6 +22,8 @@ RATE_HZ = 50.0
 DURATION_S = 10.0
 SOLVE_DELAY_S = 0.25
 NODE = 'overload_estimator'
+# The shipped configuration's worker processes: each solves one frame per SOLVE_DELAY_S.
+WORKERS = max(1, yaml.safe_load(DEFAULT_PARAMS.read_text())['/**']['ros__parameters'].get('solver_processes', 0))
 
 
 def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
@@ -72,7 +75,7 @@ def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
     processed = [m.header.stamp.nanosec for m, _ in answers]
     assert all(m.status[0].level == DiagnosticStatus.OK for m, _ in answers)
     # Slower than the input: most frames are dropped, a few are processed, in input order.
-    assert 0.2 * DURATION_S / SOLVE_DELAY_S < len(processed) < DURATION_S / SOLVE_DELAY_S + 2
+    assert 0.2 * WORKERS * DURATION_S / SOLVE_DELAY_S < len(processed) < WORKERS * (DURATION_S / SOLVE_DELAY_S + 2)
     assert processed == sorted(processed)
     # The newest frames are processed: when an answer leaves, the frame it answers was sent at
     # most about one solve ago; a FIFO without drops would lag by seconds at the end.
