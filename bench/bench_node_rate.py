@@ -21,7 +21,7 @@ received": sent but never delivered to the node, best-effort DDS; "dropped": by 
 queue, from its health report), latency (arrival of both the poses and the certificate - send
 time) p50/p90/p99/max, the per-frame solve time carried in the certificate (``solve_ms``), the
 queueing part (latency - solve time), the certified fraction, the status levels and reasons,
-the node's CPU use and the machine's load average.
+the node's CPU use (its solver processes included) and the machine's load average.
 
     PYTHONPATH=. .venv/bin/python bench/bench_node_rate.py [--quick] [--rates 20 30] [--duration S]
         [--set NAME=VALUE ...]   (node parameter overrides, e.g. --set certify_evaluations=0)
@@ -90,9 +90,20 @@ def ros_environment() -> dict:
 
 
 def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (Linux /proc), seconds."""
-    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    """utime + stime of a process and of its live descendants (the node's solver processes),
+    seconds (Linux /proc; a descendant that exits meanwhile is simply not counted)."""
+    total = 0.0
+    pending = [pid]
+    while pending:
+        current = pending.pop()
+        try:
+            fields = Path(f'/proc/{current}/stat').read_text().rsplit(')', 1)[1].split()
+            children = Path(f'/proc/{current}/task/{current}/children').read_text().split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+        pending.extend(int(child) for child in children)
+    return total
 
 
 def percentiles(values) -> dict:

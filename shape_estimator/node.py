@@ -184,6 +184,7 @@ class ShapeEstimatorNode(Node):
         if self._values['solver_processes'] > 0:
             self._pool = ProcessPool(self._values['solver_processes'])
             self._pool.warm_up()
+            concurrent.futures.wait(self._pool.prime(self._pipeline))
         self._lock = threading.Condition()                        # guards the queue and the pipeline swap
         self._frames = collections.deque(maxlen=self._values['queue_depth'])
         self._publish_lock = threading.Lock()
@@ -244,6 +245,8 @@ class ShapeEstimatorNode(Node):
         except (ProblemError, DetectionError, OSError) as error:   # ModelError and ResourceError included
             self.get_logger().warning(f'parameter change refused: {error}')
             return SetParametersResult(successful=False, reason=str(error))
+        if self._pool is not None:
+            self._pool.prime(pipeline)       # the workers build it now, not on the next frames
         with self._lock:
             self._pipeline = pipeline
             if values['queue_depth'] != self._frames.maxlen:
@@ -267,6 +270,8 @@ class ShapeEstimatorNode(Node):
         except ProblemError as error:   # e.g. a solver refusing the new aspect ratio
             self.get_logger().error(f'ignoring camera_info: {error}', throttle_duration_sec=self._values['log_throttle_s'])
             return
+        if self._pool is not None:
+            self._pool.prime(pipeline)
         with self._lock:
             self._camera_intrinsics = intrinsics
             self._pipeline = pipeline

@@ -23,6 +23,9 @@ from .detections import Frame
 from .pipeline import EstimationPipeline, FrameResult
 
 _worker = {'generation': None, 'pipeline': None}
+# A priming job holds its worker this long after building the pipeline, so that the other
+# priming jobs go to the other (idle) workers.
+PRIME_HOLD_S = 0.2
 
 
 def _initialize_worker():
@@ -33,13 +36,23 @@ def _ready() -> bool:
     return True
 
 
-def _process(generation: int, models, config, frame: Frame, delay_s: float) -> FrameResult:
+def _pipeline(generation: int, models, config) -> EstimationPipeline:
     if _worker['generation'] != generation:
         _worker['pipeline'] = EstimationPipeline(models, config, _worker['pipeline'])
         _worker['generation'] = generation
+    return _worker['pipeline']
+
+
+def _prime(generation: int, models, config) -> None:
+    _pipeline(generation, models, config)
+    time.sleep(PRIME_HOLD_S)
+
+
+def _process(generation: int, models, config, frame: Frame, delay_s: float) -> FrameResult:
+    pipeline = _pipeline(generation, models, config)
     if delay_s > 0:
         time.sleep(delay_s)      # test aid: emulate a slow solver (the node's debug_solve_delay_s)
-    return _worker['pipeline'].process(frame)
+    return pipeline.process(frame)
 
 
 class ProcessPool:
@@ -69,12 +82,22 @@ class ProcessPool:
             self._executor.shutdown(wait=False, cancel_futures=True)
             raise OSError(f'solver_processes: the worker processes did not start ({error!r})') from None
 
-    def submit(self, pipeline: EstimationPipeline, frame: Frame, delay_s: float = 0.0) -> concurrent.futures.Future:
-        """Process ``frame`` with (a worker's copy of) ``pipeline``; a Future of its FrameResult."""
+    def _generation_of(self, pipeline: EstimationPipeline) -> int:
         if pipeline is not self._pipeline:
             self._pipeline, self._generation = pipeline, next(self._generations)
-        return self._executor.submit(_process, self._generation, pipeline.models, pipeline.config, frame,
-                                     float(delay_s))
+        return self._generation
+
+    def submit(self, pipeline: EstimationPipeline, frame: Frame, delay_s: float = 0.0) -> concurrent.futures.Future:
+        """Process ``frame`` with (a worker's copy of) ``pipeline``; a Future of its FrameResult."""
+        return self._executor.submit(_process, self._generation_of(pipeline), pipeline.models, pipeline.config,
+                                     frame, float(delay_s))
+
+    def prime(self, pipeline: EstimationPipeline) -> list[concurrent.futures.Future]:
+        """Build ``pipeline`` in every worker now (Shape*'s relaxation and certificate data for
+        K = 12 take about a second), so that no frame pays for it; one job per worker."""
+        generation = self._generation_of(pipeline)
+        return [self._executor.submit(_prime, generation, pipeline.models, pipeline.config)
+                for _ in range(self.processes)]
 
     def restart(self) -> None:
         """After a worker died (BrokenProcessPool): a fresh set of workers."""

@@ -71,3 +71,12 @@ def test_a_dead_worker_is_replaced(pool):
 def test_processes_must_be_positive():
     with pytest.raises(ValueError):
         ProcessPool(0)
+
+
+def test_priming_builds_the_pipeline_in_the_workers(pool):
+    pipeline = EstimationPipeline({'toy': TOY}, PipelineConfig(solver='shape_star', gap_tolerance=2e-3))
+    primed = pool.prime(pipeline)
+    assert len(primed) == pool.processes
+    assert all(future.result(timeout=120) is None for future in primed)
+    result = pool.submit(pipeline, frames(1, seed=40)[0]).result(timeout=120).results[0]
+    assert result.certified and result.estimate.certificate.gap_tolerance == 2e-3
