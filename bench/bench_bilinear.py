@@ -17,11 +17,15 @@ the JSON records whether each was certified). Every number is an average over ``
 random problems (50 in the paper). Wall-clock and process CPU times are both recorded.
 Everything goes to bench/results/bilinear.json and the PNGs bench/results/bilinear_*.png.
 
-    PYTHONPATH=. .venv/bin/python bench/bench_bilinear.py [--quick] [--output PATH]
+    PYTHONPATH=. .venv/bin/python bench/bench_bilinear.py [--quick | --target-only] [--output PATH]
+
+``--target-only`` runs only the target (about 2 minutes) and replaces that section of an
+existing JSON, keeping the sweeps (the JSON then says which sections were run when).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -124,6 +128,7 @@ def time_sweep(name: str, spec: dict, rng: np.random.Generator, log) -> dict:
 
 
 def target_run(spec: dict, rng: np.random.Generator, log) -> dict:
+    load_before = os.getloadavg()
     trials = []
     for trial in range(spec['trials']):
         scene = sec61_scene(spec['m'], spec['n'], spec['noise'], rng)
@@ -132,7 +137,9 @@ def target_run(spec: dict, rng: np.random.Generator, log) -> dict:
         log(f'  target trial {trial + 1}/{spec["trials"]}: l1 {record["l1"]["wall_s"]:.1f} s '
             f'(gap {record["l1"]["relative_gap"]:.1e}), l2 {record["l2"]["wall_s"]:.1f} s '
             f'(gap {record["l2"]["relative_gap"]:.1e})')
-    result = dict(spec=spec, target_s=TARGET_S, trials=trials)
+    result = dict(spec=spec, target_s=TARGET_S, trials=trials,
+                  load_average=dict(before=list(load_before), after=list(os.getloadavg())),
+                  run_at=time.strftime('%Y-%m-%d %H:%M:%S'))
     for norm in ('l1', 'l2'):
         times = [t[norm]['wall_s'] for t in trials]
         certified = [t[norm]['certified'] for t in trials]
@@ -189,9 +196,47 @@ def _plot(results: dict, directory: Path) -> list:
     return written
 
 
+def _print_target(target: dict):
+    spec = target['spec']
+    for norm in ('l1', 'l2'):
+        entry = target[norm]
+        print(f'target m = {spec["m"]}, N = {spec["n"]}, {spec["noise"]} % noise, {norm.upper()}: median '
+              f'{entry["median_wall_s"]:.1f} s wall ({entry["median_cpu_s"]:.1f} s CPU), certified '
+              f'{entry["certified_rate"]:.0%} -> {"PASS" if entry["passed"] else "FAIL"} (<= {TARGET_S:g} s)')
+    print(f'(2-core machine shared with other work: wall-clock times are noisy; load average '
+          f'{target["load_average"]["before"][0]:.2f} before, {target["load_average"]["after"][0]:.2f} after)')
+
+
+def _target_only(plan: dict, rng: np.random.Generator, log, output: Path, arguments) -> int:
+    """The target alone (its problems are the first draws of the seed, as in the full run),
+    written into the existing JSON in place of its target section."""
+    started = time.perf_counter()
+    log('target')
+    target = target_run(plan['target'], rng, log)
+    if output.exists():
+        data = json.loads(output.read_text())
+        if data.get('seed') != arguments.seed or data.get('quick') != arguments.quick:
+            raise SystemExit(f'{output} was written with another seed or plan; run the full benchmark')
+    else:
+        data = dict(machine=machine_info(), quick=arguments.quick, seed=arguments.seed, epsilon=1e-3,
+                    epsilon_kind='relative gap (upper - lower) / upper', results={}, plots=[])
+    data['results']['target'] = target
+    data['target_machine'] = machine_info()
+    data['target_total_s'] = time.perf_counter() - started
+    data['sections_note'] = (f'target re-run alone on {target["run_at"]} (--target-only); the other '
+                             'sections are from the last full run (total_s)')
+    write_json(output, data)
+    print()
+    _print_target(target)
+    print(f'wrote {output} (target section)')
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--quick', action='store_true', help='small sizes and few trials')
+    parser.add_argument('--target-only', action='store_true',
+                        help='run only the target (m = 20, N = 100, 0.5 %%) and replace it in the existing JSON')
     parser.add_argument('--output', default=str(RESULTS_DIR / 'bilinear.json'))
     parser.add_argument('--seed', type=int, default=2008)
     arguments = parser.parse_args(argv)
@@ -201,6 +246,9 @@ def main(argv=None) -> int:
 
     def log(text):
         print(f'[{time.perf_counter() - started:7.1f} s] {text}', flush=True)
+
+    if arguments.target_only:
+        return _target_only(plan, rng, log, Path(arguments.output), arguments)
 
     results = {}
     for name in ('target', 'errors_noise', 'errors_outliers', 'time_noise', 'time_exemplars', 'time_points'):
@@ -240,14 +288,7 @@ def main(argv=None) -> int:
                  f'{row["summary"]["l1"]["certified_rate"]:.0%}'] for row in results[name]['rows']]
         print(format_table(header, rows))
         print()
-    target = results['target']
-    spec = target['spec']
-    for norm in ('l1', 'l2'):
-        entry = target[norm]
-        print(f'target m = {spec["m"]}, N = {spec["n"]}, {spec["noise"]} % noise, {norm.upper()}: median '
-              f'{entry["median_wall_s"]:.1f} s wall ({entry["median_cpu_s"]:.1f} s CPU), certified '
-              f'{entry["certified_rate"]:.0%} -> {"PASS" if entry["passed"] else "FAIL"} (<= {TARGET_S:g} s)')
-    print('(2-core machine shared with other work: wall-clock times are noisy)')
+    _print_target(results['target'])
     print(f'wrote {output} and {", ".join(str(p) for p in plots)}')
     return 0
 
