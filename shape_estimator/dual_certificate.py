@@ -26,8 +26,11 @@ Whatever the search reaches, the bound reported is relaxation.valid_lower_bound 
 (the dual residual and any negative eigenvalue are charged against it), so a wrong or
 inaccurate candidate gives a weak bound, never a false one. On the Sec. 7.1 protocol 7 to 10
 spectra certify a globally optimal candidate; a non-optimal candidate (a local minimum) makes
-the face-restricted set empty, and an ill-conditioned basis (the shipped car exemplars) makes
-the search creep: both end without a certificate (STALL_CHECK_AFTER).
+the face-restricted set empty and the search ends without a certificate (STALL_CHECK_AFTER).
+From the least-norm point of the affine set, an ill-conditioned basis (the shipped car
+exemplars) makes the search creep too; started from the trivial certificate f >= 0
+(MomentRelaxation.objective_gram_dual, projected onto the face) it certifies noisy car views in
+40-150 spectra. With ``target_gap`` it stops once the spectra imply a bound within that gap.
 """
 from __future__ import annotations
 
@@ -56,7 +59,6 @@ STALL_PROGRESS = 0.05
 # max(|objective|, FOUND_FLOOR * q_0) as in certificate.relative_gap.
 FOUND_GAP = 1e-4
 FOUND_FLOOR = 1e-6
-
 
 
 @dataclass(frozen=True)

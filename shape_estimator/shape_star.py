@@ -229,31 +229,24 @@ class ShapeStar:
             # well-conditioned bases; gives up early (the stall rule) on non-optimal candidates,
             # which no start certifies (measured on 13 Sec. 7.1 problems: the other start,
             # below, takes 10-20 spectra where this one takes 7-12, and certified none it missed).
-            searches = [dict()]
+            search = dict()
         elif self.certify_evaluations > 0:
             # From the trivial certificate f >= 0 (relaxation.objective_gram_dual): close to the
             # certificate of a small-residual fit, what nearly collinear exemplar bases need.
-            searches = [dict(max_evaluations=self.certify_evaluations, stall_check=False,
-                             start=self.relaxation.objective_gram_dual(normalized))]
+            search = dict(max_evaluations=self.certify_evaluations, stall_check=False,
+                          start=self.relaxation.objective_gram_dual(normalized))
         else:
-            searches = []
-        lower, evaluations = float('-inf'), 0
-        for options in searches:
-            found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target,
-                                           deadline=deadline, **options)
-            evaluations += found.evaluations
-            lower = max(lower, found.lower_bound)
-            if relative_gap(value, lower, reference) <= self.gap_tolerance:
-                # Only the valid bound decides (a dual residual or a negative eigenvalue is
-                # charged to it); the relaxation's optimum is then within the gap of a rank-one
-                # point, the candidate's.
-                return dict(candidate, lower=lower, ratio=float('inf'), rank=1,
-                            status=f'dual certificate of a local candidate ({evaluations} spectra)')
-        if not searches:
-            status = 'no dual certificate search (nearly collinear basis and certify_evaluations = 0)'
-        else:
-            status = f'no dual certificate found for the local candidate ({evaluations} spectra)'
-        return dict(candidate, lower=lower, ratio=float('nan'), rank=0, status=status)
+            return dict(candidate, lower=float('-inf'), ratio=float('nan'), rank=0,
+                        status='no dual certificate search (nearly collinear basis and certify_evaluations = 0)')
+        found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target,
+                                       deadline=deadline, **search)
+        # Only the valid bound decides (a dual residual or a negative eigenvalue is charged to it).
+        if relative_gap(value, found.lower_bound, reference) > self.gap_tolerance:
+            return dict(candidate, lower=found.lower_bound, ratio=float('nan'), rank=0,
+                        status=f'no dual certificate found for the local candidate ({found.evaluations} spectra)')
+        # The relaxation's optimum is within the gap of a rank-one point: the candidate's.
+        return dict(candidate, lower=found.lower_bound, ratio=float('inf'), rank=1,
+                    status=f'dual certificate of a local candidate ({found.evaluations} spectra)')
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
         """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""
