@@ -99,34 +99,49 @@ def _jacobian(problem: NormalizedProblem, coefficients, rotation):
     return residuals.ravel(), jac
 
 
-def _bounded_damped_step(gram, gradient, lower, upper):
-    """argmin_d 0.5 d^T G d + g . d subject to lower <= d <= upper, G positive definite, by a
-    primal active set: free variables solve the reduced Newton system, variables that leave
-    their box are fixed at the violated bound, and a fixed one is released when its
-    multiplier says the objective decreases inside the box. Small dimension (3 + K)."""
+def box_quadratic_minimum(gram, gradient, lower, upper):
+    """argmin_d 0.5 d^T G d + g . d subject to lower <= d <= upper (lower <= 0 <= upper, entries
+    may be infinite), G positive definite, by the primal active-set method (Nocedal & Wright,
+    Alg. 16.3) from d = 0: free variables solve the reduced Newton system; a step that would
+    leave the box stops at the first bound it meets, which joins the working set; a bound leaves
+    it when its multiplier says the objective decreases inside the box. Exact to round-off, and
+    a few iterations for n = 3 + K (a variant that clipped every violated variable at once
+    cycled up to its iteration cap on some car problems, 0.3 s per refine)."""
     n = len(gradient)
-    fixed = np.zeros(n, dtype=bool)
-    step = np.zeros(n)
-    for _ in range(4 * n + 4):
-        free = ~fixed
-        step_free = np.linalg.solve(gram[np.ix_(free, free)],
-                                    -(gradient[free] + gram[np.ix_(free, fixed)] @ step[fixed]))
-        candidate = step.copy()
-        candidate[free] = step_free
-        violated = free & ((candidate < lower - 1e-15) | (candidate > upper + 1e-15))
-        if np.any(violated):
-            step = np.clip(candidate, lower, upper)
-            step[free & ~violated] = candidate[free & ~violated]
-            fixed |= violated
-            continue
-        step = candidate
-        multiplier = gram @ step + gradient
-        # At a lower bound the multiplier must be >= 0, at an upper bound <= 0.
-        release = fixed & (((step <= lower) & (multiplier < -1e-14)) | ((step >= upper) & (multiplier > 1e-14)))
-        if not np.any(release):
-            return step
-        fixed &= ~release
-    return np.clip(step, lower, upper)
+    x = np.zeros(n)
+    at_lower, at_upper = lower >= 0.0, upper <= 0.0
+    for _ in range(10 * n + 10):
+        working = at_lower | at_upper
+        free = np.flatnonzero(~working)
+        if len(free):
+            bound = np.flatnonzero(working)
+            rhs = -gradient[free]
+            if len(bound):
+                rhs = rhs - gram[np.ix_(free, bound)] @ x[bound]
+            step = np.linalg.solve(gram[np.ix_(free, free)], rhs) - x[free]
+            # the largest fraction of the step that stays in the box, and the bound that limits it
+            room = np.where(step < 0, lower[free], upper[free]) - x[free]
+            moving = step != 0
+            ratios = np.full(len(free), np.inf)
+            ratios[moving] = np.maximum(room[moving] / step[moving], 0.0)
+            blocking = int(np.argmin(ratios))
+            if ratios[blocking] < 1.0:
+                x[free] += ratios[blocking] * step
+                index = free[blocking]
+                if step[blocking] < 0:
+                    at_lower[index], x[index] = True, lower[index]
+                else:
+                    at_upper[index], x[index] = True, upper[index]
+                continue
+            x[free] += step
+        multiplier = gram @ x + gradient
+        # at a lower bound the multiplier must be >= 0, at an upper bound <= 0
+        wrong = np.where(at_lower, -multiplier, 0.0) + np.where(at_upper, multiplier, 0.0)
+        worst = int(np.argmax(wrong))
+        if wrong[worst] <= 1e-14 * (np.abs(multiplier).max() + 1e-300):
+            return x
+        at_lower[worst] = at_upper[worst] = False
+    return np.clip(x, lower, upper)
 
 
 def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
@@ -152,7 +167,7 @@ def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
         gradient = jac.T @ residuals + linear / 2.0
         lower = np.concatenate([np.full(3, -np.inf), -c])
         upper_step = np.concatenate([np.full(3, np.inf), upper_c - c])
-        step = _bounded_damped_step(gram + damping * gram_scale * np.eye(3 + K), gradient, lower, upper_step)
+        step = box_quadratic_minimum(gram + damping * gram_scale * np.eye(3 + K), gradient, lower, upper_step)
         c_new = np.clip(c + step[3:], 0.0, upper_c)
         R_new = exp_so3(step[:3]) @ R
         value_new = problem.objective(R_new, c_new)

@@ -166,3 +166,36 @@ def test_unknown_solver_name_names_the_field():
         make_solver('no_such_solver', np.random.default_rng(0).normal(size=(2, 6, 3)))
     assert raised.value.field == 'solver'
     assert 'shape_star' in str(raised.value)
+
+
+def test_box_quadratic_minimum_is_exact():
+    """Against the best of all 3^n choices of free / at lower / at upper (each solved exactly)."""
+    import itertools
+    from shape_estimator.local import box_quadratic_minimum
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        n = int(rng.integers(1, 7))
+        factor = rng.normal(size=(n + 2, n))
+        gram, gradient = factor.T @ factor + 1e-3 * np.eye(n), 3.0 * rng.normal(size=n)
+        lower = np.where(rng.random(n) < 0.8, -rng.random(n), -np.inf)
+        upper = np.where(rng.random(n) < 0.8, rng.random(n), np.inf)
+        lower[rng.random(n) < 0.2] = 0.0          # variables that start on their bound, as c_k = 0
+        found = box_quadratic_minimum(gram, gradient, lower, upper)
+        assert np.all(found >= lower) and np.all(found <= upper)
+
+        def value(x):
+            return 0.5 * x @ gram @ x + gradient @ x
+        best = np.inf
+        for pattern in itertools.product((0, 1, 2), repeat=n):
+            pattern = np.array(pattern)
+            point = np.where(pattern == 1, lower, np.where(pattern == 2, upper, 0.0))
+            fixed = pattern > 0
+            if not np.all(np.isfinite(point[fixed])):
+                continue
+            free = ~fixed
+            if np.any(free):
+                point[free] = np.linalg.solve(gram[np.ix_(free, free)],
+                                              -(gradient[free] + gram[np.ix_(free, fixed)] @ point[fixed]))
+            if np.all(point >= lower - 1e-12) and np.all(point <= upper + 1e-12):
+                best = min(best, value(point))
+        assert value(found) <= best + 1e-12 * max(1.0, abs(best))
