@@ -107,6 +107,18 @@ class Box:
         high.camera_lo[index] = middle
         return low, high
 
+    def intersect(self, variable: int, sign: float, value: float) -> None:
+        """Apply the bound sign * x_variable >= value, variables 0-5 the camera entries, 6 on
+        the coefficients (sign > 0: a lower bound value, else an upper bound -value)."""
+        if variable < 6:
+            low, high, index = self.camera_lo, self.camera_hi, variable
+        else:
+            low, high, index = self.alpha_lo, self.alpha_hi, variable - 6
+        if sign > 0:
+            low[index] = max(low[index], value)
+        else:
+            high[index] = min(high[index], -value)
+
     def is_empty(self) -> bool:
         return bool(np.any(self.camera_lo > self.camera_hi) or np.any(self.alpha_lo > self.alpha_hi)
                     or self.alpha_lo.sum() > 1.0 or self.alpha_hi.sum() < 1.0)
@@ -170,17 +182,7 @@ class TighteningRound:
         """Intersect the bound sign * x_variable >= value; False when the box became empty."""
         with self._lock:
             box = self.box
-            if variable < 6:
-                if sign > 0:
-                    box.camera_lo[variable] = max(box.camera_lo[variable], value)
-                else:
-                    box.camera_hi[variable] = min(box.camera_hi[variable], -value)
-            else:
-                i = variable - 6
-                if sign > 0:
-                    box.alpha_lo[i] = max(box.alpha_lo[i], value)
-                else:
-                    box.alpha_hi[i] = min(box.alpha_hi[i], -value)
+            box.intersect(variable, sign, value)
             if box.is_empty():
                 self.empty = True
             self._completed += 1
@@ -778,17 +780,7 @@ class McCormickRelaxation:
                 value = self.safe_bound(cost, duals[(variable, sign)], ball=ball)
                 if not np.isfinite(value):
                     continue
-                if variable < 6:
-                    if sign > 0:
-                        tightened.camera_lo[variable] = max(tightened.camera_lo[variable], value)
-                    else:
-                        tightened.camera_hi[variable] = min(tightened.camera_hi[variable], -value)
-                else:
-                    i = variable - 6
-                    if sign > 0:
-                        tightened.alpha_lo[i] = max(tightened.alpha_lo[i], value)
-                    else:
-                        tightened.alpha_hi[i] = min(tightened.alpha_hi[i], -value)
+                tightened.intersect(variable, sign, value)
                 if tightened.is_empty():
                     return None
         return tightened
