@@ -26,7 +26,7 @@
     certify_time_limit_s: 1.0   # time budget per SDP solve / branch and bound; not certified in time -> WARN (0: none)
     sdp_fallback: false         # true: solve the SDP when the fast dual certificate search fails (slow)
     certify_evaluations: 0      # spectra of the certificate search that exemplar models (car, human) need:
-                                # 150 certifies ~1/3 of car frames at ~1 frame/s; 0: uncertified, ~14 frames/s
+                                # 150 certifies ~1/3 of car frames at ~2.6 frames/s; 0: uncertified, ~20 frames/s
 
     # Keypoint scores -> weights: binary (1), linear (score) or squared (score^2), for scores
     # above score_threshold; others (and score <= 0 or NaN u/v) are missing.

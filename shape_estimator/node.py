@@ -87,8 +87,8 @@ PARAMETERS = {
     'certify_evaluations': _integer('Spectra (about 4 ms each for the car) of the dual certificate search '
                                     'started from the trivial certificate, which nearly collinear exemplar '
                                     'models (car, human) need to certify: 150 certifies about a third of '
-                                    'car frames at about 1 frame/s; 0 (default) publishes them uncertified '
-                                    'at once (about 14 frames/s).', 0, 100000, 0),
+                                    'car frames at about 2.6 frames/s (2 solver processes); 0 (default) '
+                                    'publishes them uncertified at once (about 20 frames/s).', 0, 100000, 0),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '

@@ -100,9 +100,12 @@ class ProcessPool:
                 for _ in range(self.processes)]
 
     def restart(self) -> None:
-        """After a worker died (BrokenProcessPool): a fresh set of workers."""
+        """After a worker died (BrokenProcessPool): a fresh set of workers, primed with the
+        last pipeline submitted."""
         self._executor.shutdown(wait=False, cancel_futures=True)
         self._executor = self._start()
+        if self._pipeline is not None:
+            self.prime(self._pipeline)
 
     def shutdown(self) -> None:
         """Cancel what has not started and wait for the solves in progress."""
