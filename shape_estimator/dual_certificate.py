@@ -158,7 +158,7 @@ class CandidateCertifier:
 
         def project(v):
             v_null = self._project_null(v)
-            return self._project_null(v - Ft @ scipy.linalg.cho_solve(factor, F @ v_null))
+            return self._project_null(v - Ft @ scipy.linalg.cho_solve(factor, F @ v_null, check_finite=False))
 
         # The least-norm d with A^T d = -q, then moved inside null(A^T) until F d = 0.
         d0 = -self._A_gram_inverse @ q
