@@ -25,9 +25,11 @@ from .solvers import estimate_from_normalized
 INNER_SOLVERS = ('local', 'shape_star')
 # Noise-bound multipliers of the continuation retried after a collapse (loose to exact).
 COLLAPSE_RETRY_BOUND_FACTORS = (10.0, 3.0, 1.0)
-# Altern iterations and Gauss-Newton steps of the local first solve (Altern gets close, Gauss-
-# Newton converges; more Altern iterations changed nothing measurable).
-FIRST_ALTERN_ITERATIONS = 5
+# Altern iterations and Gauss-Newton steps of the local first solve (one Altern iteration from
+# the mean shape gets close, Gauss-Newton converges). Measured (Sec. 7.1 K = 5 at 50-70 %
+# outliers, 40 problems; car at 30 and 50 %, human at 30 %, 30 scenes each): 1 and 5 Altern
+# iterations reach the same estimates, 1 in 10 % less time.
+FIRST_ALTERN_ITERATIONS = 1
 FIRST_GAUSS_NEWTON_STEPS = 10
 
 

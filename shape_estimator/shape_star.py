@@ -27,8 +27,11 @@ from .relaxation import MomentRelaxation
 BOUND_CONTACT = 1e-4
 # The local look beyond the box runs when some coefficient exceeds this fraction of the box.
 OUTSIDE_CHECK_FROM = 0.9
-# Altern iterations of the local candidate (the LM polish of _candidate converges it).
-CANDIDATE_ALTERN_ITERATIONS = 5
+# Altern iterations of the local candidate (the LM polish of _candidate converges it). Measured
+# (Sec. 7.1, 40 problems per K, interleaved): 1 iteration certifies the same candidates as 5
+# (every one by the fast path at K = 5, 10, 20; the same objectives and certificates on noisy
+# car and human views), K = 5 in 20.1 ms instead of 22.9 ms.
+CANDIDATE_ALTERN_ITERATIONS = 1
 # The dual certificate search stops once the bound its spectra imply is within this fraction
 # of gap_tolerance (the valid bound, recomputed after, differs from it by round-off).
 SEARCH_GAP_FRACTION = 0.5
