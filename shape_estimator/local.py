@@ -88,15 +88,15 @@ def _jacobian(problem: NormalizedProblem, coefficients, rotation):
     Pi = problem.projection
     rotated = _shape(problem, coefficients) @ rotation.T                     # (N, 3): R S_i
     residuals = (problem.keypoints - rotated @ Pi.T) * sqrt_w[:, None]
-    # d(Pi [omega]_x R S_i)/d omega = -Pi [R S_i]_x, so de/d omega = Pi [R S_i]_x.
-    skew = np.zeros((len(rotated), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = -rotated[:, 2], rotated[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = rotated[:, 2], -rotated[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = -rotated[:, 1], rotated[:, 0]
-    d_omega = np.einsum('ea,nab->neb', Pi, skew) * sqrt_w[:, None, None]       # (N, 2, 3)
-    d_coeff = -np.einsum('knd,ed->nek', problem.basis, Pi @ rotation) * sqrt_w[:, None, None]
-    jac = np.concatenate([d_omega, d_coeff], axis=2).reshape(-1, 3 + problem.num_shapes)
-    return residuals.ravel(), jac
+    # d(Pi [omega]_x R S_i)/d omega = -Pi [R S_i]_x, so de/d omega = Pi [R S_i]_x (the first
+    # two rows of the skew matrix, Pi being diagonal).
+    K, N = problem.basis.shape[:2]
+    jac = np.zeros((N, 2, 3 + K))
+    jac[:, 0, 1], jac[:, 0, 2] = -Pi[0, 0] * rotated[:, 2], Pi[0, 0] * rotated[:, 1]
+    jac[:, 1, 0], jac[:, 1, 2] = Pi[1, 1] * rotated[:, 2], -Pi[1, 1] * rotated[:, 0]
+    jac[:, :, 3:] = -(problem.basis.reshape(K * N, 3) @ (Pi @ rotation).T).reshape(K, N, 2).transpose(1, 2, 0)
+    jac *= sqrt_w[:, None, None]
+    return residuals.ravel(), jac.reshape(2 * N, 3 + K)
 
 
 def box_quadratic_minimum(gram, gradient, lower, upper):
