@@ -168,6 +168,11 @@ def refine(problem: NormalizedProblem, coefficients, rotation, upper=np.inf,
         lower = np.concatenate([np.full(3, -np.inf), -c])
         upper_step = np.concatenate([np.full(3, np.inf), upper_c - c])
         step = box_quadratic_minimum(gram + damping * gram_scale * np.eye(3 + K), gradient, lower, upper_step)
+        # The Gauss-Newton model's decrease for this step: at round-off level the point is
+        # stationary (rejected steps there would only raise the damping, up to 20 of them).
+        predicted = -float(gradient @ step + 0.5 * step @ gram @ step)
+        if predicted <= tolerance * max(value, 1e-300):
+            break
         c_new = np.clip(c + step[3:], 0.0, upper_c)
         R_new = exp_so3(step[:3]) @ R
         value_new = problem.objective(R_new, c_new)
