@@ -99,6 +99,8 @@ def gauss_newton_step(problem: ShapeProblem, rotation, coefficients, steps: int 
         for _ in range(8):
             step = np.zeros(3 + K)
             step[free] = np.linalg.solve(reduced_gram + damping * np.diag(scaling), -reduced_gradient)
+            if -(reduced_gradient @ step[free] + 0.5 * step[free] @ reduced_gram @ step[free]) <= 1e-14 * value:
+                return R, c, e   # converged: the model's decrease is at round-off level
             R_new = exp_so3(step[:3]) @ R
             c_new = np.maximum(c + step[3:], 0.0)
             e_new = residuals(R_new, c_new)
