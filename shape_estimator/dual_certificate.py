@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import scipy.linalg
@@ -69,6 +70,19 @@ class CandidateCertificate:
     evaluations: int          # spectra computed by the search
     found: bool               # the face spectra became PSD and lower_bound reaches the objective (FOUND_GAP)
     seconds: float
+
+
+@dataclass(frozen=True)
+class CandidateFace:
+    """Where a candidate's certificate must lie (CandidateCertifier.face): d = point + s with
+    project(s) = s, and the blocks, restricted to the faces below, positive semidefinite."""
+    objective: float          # q . m(x*)
+    scale: float              # the denominator of relative gaps: max(|objective|, FOUND_FLOOR q_0)
+    constrained: np.ndarray   # localizing blocks whose multiplier must annihilate [1, r*]
+    moment_face: np.ndarray   # orthonormal basis of the complement of m2(x*) (columns)
+    localizing_face: np.ndarray   # ... of [1, r*]
+    point: np.ndarray         # a point of the affine set
+    project: Callable         # orthogonal projection onto its direction space
 
 
 class CandidateCertifier:
@@ -118,23 +132,12 @@ class CandidateCertifier:
         return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(offset, self.num_duals))
 
-    # ------------------------------------------------------------------ the search
-    def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 30,
-                margin: float = 0.0, start: np.ndarray | None = None,
-                target_gap: float | None = None, stall_check: bool = True,
-                deadline: float = np.inf) -> CandidateCertificate:
-        """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
-        <= ACTIVE_COEFFICIENT are taken as c_k = 0).
-
-        ``margin`` asks the face spectra to exceed it. ``start`` is a dual vector to start from
-        (projected onto the face's affine set), e.g. relaxation.objective_gram_dual; by default
-        the least-norm point of that set. ``target_gap`` stops the search as soon as the bound
-        that the spectra imply is within that relative gap of the objective (PSD spectra are not
-        needed for a bound within the caller's tolerance); ``found`` then means the valid bound
-        is within it, else within FOUND_GAP. ``stall_check`` False searches the whole budget
-        (an ill-conditioned basis makes the penalty creep for a long time before it closes the
-        gap); ``deadline`` (time.perf_counter) ends the search too."""
-        tic = time.perf_counter()
+    # ------------------------------------------------------------------ the candidate's face
+    def face(self, q: np.ndarray, coefficients, rotation, start: np.ndarray | None = None) -> 'CandidateFace':
+        """The affine set a certificate of the candidate lies in (A^T d = -q and the
+        complementary slackness equations of the module docstring), its orthogonal projector,
+        and the point of it nearest ``start`` (default: its least-norm point). Normalized
+        coefficients; entries <= ACTIVE_COEFFICIENT are taken as c_k = 0."""
         relaxation = self.relaxation
         K = relaxation.num_shapes
         coefficients = np.where(np.asarray(coefficients, dtype=float) <= ACTIVE_COEFFICIENT, 0.0, coefficients)
@@ -161,15 +164,38 @@ class CandidateCertifier:
             return self._project_null(v - Ft @ scipy.linalg.cho_solve(factor, F @ v_null, check_finite=False))
 
         # The least-norm d with A^T d = -q, then moved inside null(A^T) until F d = 0.
-        d0 = -self._A_gram_inverse @ q
-        d0 = d0 - self._project_null(Ft @ scipy.linalg.cho_solve(factor, F @ d0))
+        point = -self._A_gram_inverse @ q
+        point = point - self._project_null(Ft @ scipy.linalg.cho_solve(factor, F @ point))
         if start is not None:
-            d0 = d0 + project(np.asarray(start, dtype=float) - d0)
+            point = point + project(np.asarray(start, dtype=float) - point)
+        return CandidateFace(objective=objective,
+                             scale=max(abs(objective), FOUND_FLOOR * abs(float(q[0])), 1e-300),
+                             constrained=constrained, moment_face=_complement(moment_u),
+                             localizing_face=_complement(localizing_u), point=point, project=project)
 
-        moment_face = _complement(moment_u)
-        localizing_face = _complement(localizing_u)
+    # ------------------------------------------------------------------ the search
+    def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 30,
+                margin: float = 0.0, start: np.ndarray | None = None,
+                target_gap: float | None = None, stall_check: bool = True,
+                deadline: float = np.inf) -> CandidateCertificate:
+        """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
+        <= ACTIVE_COEFFICIENT are taken as c_k = 0).
+
+        ``margin`` asks the face spectra to exceed it. ``start`` is a dual vector to start from
+        (projected onto the face's affine set), e.g. relaxation.objective_gram_dual; by default
+        the least-norm point of that set. ``target_gap`` stops the search as soon as the bound
+        that the spectra imply is within that relative gap of the objective (PSD spectra are not
+        needed for a bound within the caller's tolerance); ``found`` then means the valid bound
+        is within it, else within FOUND_GAP. ``stall_check`` False searches the whole budget
+        (an ill-conditioned basis makes the penalty creep for a long time before it closes the
+        gap); ``deadline`` (time.perf_counter) ends the search too."""
+        tic = time.perf_counter()
+        relaxation = self.relaxation
+        face = self.face(q, coefficients, rotation, start)
+        d0, project, constrained = face.point, face.project, face.constrained
+        moment_face, localizing_face = face.moment_face, face.localizing_face
+        objective, scale = face.objective, face.scale
         free = ~constrained
-        scale = max(abs(objective), FOUND_FLOOR * abs(float(q[0])), 1e-300)
         evaluations = 0
         found = {}
         history = []
