@@ -316,6 +316,39 @@ def test_block_diagonal_inverse_inverts_the_gram_matrix(num_shapes):
     assert inverse.nnz < 0.5 * gram.shape[0] ** 2   # really block diagonal, not a dense inverse
 
 
+def test_face_is_the_affine_set_of_the_candidates_certificates():
+    """CandidateCertifier.face: its point satisfies A^T d = -q and complementary slackness (the
+    moment block annihilates m2(x*), each constrained localizing block [1, r*]); project is the
+    orthogonal projector onto the directions that keep both; the point from a start is the
+    nearest point of the set to it."""
+    rng, normalized, q, rotation, coefficients, _ = _global_candidate(9400)
+    relaxation = moment_relaxation(5)
+    certifier = candidate_certifier(5)
+    start = relaxation.objective_gram_dual(normalized)
+    moments = relaxation.moment_vector(coefficients, rotation)
+    u = moments[[relaxation.index[m] for m in relaxation.moment_basis]]
+    u_local = moments[[relaxation.index[m] for m in relaxation.localizing_basis]]
+    least_norm = certifier.face(q, coefficients, rotation)
+    face = certifier.face(q, coefficients, rotation, start)
+    assert face.objective == pytest.approx(normalized.objective(rotation, coefficients), rel=1e-12)
+    assert face.constrained.all()   # every c_k > 0 at this candidate, and 1 - c_k^2 > 0
+    for point in (least_norm.point, face.point):
+        assert np.linalg.norm(relaxation.A.T @ point + q) <= 1e-9 * np.linalg.norm(q)
+        _, matrices = relaxation.split_dual(point)
+        assert np.linalg.norm(matrices[0] @ u) <= 1e-9 * np.linalg.norm(matrices[0]) * np.linalg.norm(u)
+        for Y in matrices[1:]:
+            assert np.linalg.norm(Y @ u_local) <= 1e-9 * max(np.linalg.norm(Y), 1.0) * np.linalg.norm(u_local)
+    v, w = rng.normal(size=len(start)), rng.normal(size=len(start))
+    pv, pw = face.project(v), face.project(w)
+    np.testing.assert_allclose(face.project(pv), pv, atol=1e-9 * np.linalg.norm(pv))   # idempotent
+    assert pv @ w == pytest.approx(v @ pw, rel=1e-9)                                    # symmetric
+    assert np.linalg.norm(relaxation.A.T @ pv) <= 1e-9 * np.linalg.norm(v)
+    # the point from the start is the start's orthogonal projection onto the set
+    residual = start - face.point
+    assert np.linalg.norm(face.project(residual)) <= 1e-8 * np.linalg.norm(residual)
+    assert np.linalg.norm(start - face.point) <= np.linalg.norm(start - least_norm.point)
+
+
 @pytest.mark.parametrize('num_shapes', [1, 5])
 def test_certified_dual_satisfies_the_equality_and_complementary_slackness(num_shapes):
     _, normalized, q, rotation, coefficients, optimum = _global_candidate(9500 + num_shapes, num_shapes)
