@@ -117,20 +117,31 @@ class CandidateCertifier:
 
     def _face_map(self, moment_u: np.ndarray, localizing_u: np.ndarray, constrained: np.ndarray):
         """Sparse F with F d = [Y_M u_M; Y_g u_g for each constrained localizing block]."""
-        rows, cols, vals = [], [], []
-        layouts = [(self._moment, self._moment.start, moment_u)]
-        layouts += [(self._localizing, self._localizing_start + b * self._localizing.length, localizing_u)
-                    for b in np.flatnonzero(constrained)]
-        offset = 0
-        for layout, start, u in layouts:
-            entries = start + np.arange(layout.length)
-            off = layout.lower_i != layout.lower_j
-            rows += [offset + layout.lower_i, offset + layout.lower_j[off]]
-            cols += [entries, entries[off]]
-            vals += [u[layout.lower_j] / layout.scale, u[layout.lower_i[off]] / layout.scale[off]]
-            offset += layout.size
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(offset, self.num_duals))
+        moment, localizing = self._moment, self._localizing
+        blocks = np.flatnonzero(constrained)
+        m_rows, m_entries, m_u, m_weight = moment.face_pattern
+        l_rows, l_entries, l_u, l_weight = localizing.face_pattern
+        rows = np.concatenate([m_rows, (moment.size + localizing.size * np.arange(len(blocks)))[:, None]
+                               + l_rows[None]], axis=None)
+        cols = np.concatenate([moment.start + m_entries, (self._localizing_start + localizing.length * blocks)[:, None]
+                               + l_entries[None]], axis=None)
+        vals = np.concatenate([moment_u[m_u] * m_weight, np.tile(localizing_u[l_u] * l_weight, len(blocks))])
+        return sp.csr_matrix((vals, (rows, cols)), shape=(moment.size + localizing.size * len(blocks), self.num_duals))
+
+    def _face_map_gram(self, moment_u: np.ndarray, localizing_u: np.ndarray, constrained: np.ndarray) -> np.ndarray:
+        """F F^T in closed form: block diagonal, (|u|^2 I + u u^T) / 2 per block (each svec entry
+        (i, j) of a block enters rows i and j of Y u, with weights u_j and u_i, over sqrt(2) when
+        i != j)."""
+        def block(u):
+            return 0.5 * (np.eye(len(u)) * (u @ u) + np.outer(u, u))
+
+        count, n, m = int(np.count_nonzero(constrained)), len(moment_u), len(localizing_u)
+        gram = np.zeros((n + count * m, n + count * m))
+        gram[:n, :n] = block(moment_u)
+        tail = gram[n:, n:].reshape(count, m, count, m)
+        diagonal = np.arange(count)
+        tail[diagonal, :, diagonal, :] = block(localizing_u)
+        return gram
 
     # ------------------------------------------------------------------ the candidate's face
     def face(self, q: np.ndarray, coefficients, rotation, start: np.ndarray | None = None) -> 'CandidateFace':
@@ -152,12 +163,12 @@ class CandidateCertifier:
         # The projector onto {A^T d = 0, F d = 0} is P_A (I - F^T (F P_A F^T)^-1 F P_A), with
         # P_A the projector onto null(A^T); F P_A F^T = F F^T - (F A) (A^T A)^-1 (F A)^T.
         FA = F @ self._A
-        face_gram = (F @ F.T - FA @ self._gram_inverse @ FA.T).toarray()
+        face_gram = self._face_map_gram(moment_u, localizing_u, constrained) - (FA @ self._gram_inverse @ FA.T).toarray()
         # The face equations are dependent (a few zero eigenvalues): a tiny ridge keeps the
         # Cholesky factor defined; along those directions P_A F^T is ~0, so nothing changes.
         face_gram += np.eye(len(face_gram)) * (1e-11 * np.trace(face_gram) / len(face_gram) + 1e-300)
         factor = scipy.linalg.cho_factor(face_gram)
-        Ft = F.T.tocsr()
+        Ft = F.T
 
         def project(v):
             v_null = self._project_null(v)
@@ -288,6 +299,12 @@ class _BlockLayout:
         self.size = int(lower_i.max()) + 1
         self.length = len(lower_i)
         self.scale = np.where(lower_i == lower_j, 1.0, np.sqrt(2.0))
+        # F d = Y u for this block (CandidateCertifier._face_map): svec entry e = (i, j) adds
+        # u_j d_e / scale_e to row i and, off the diagonal, u_i d_e / scale_e to row j.
+        off = lower_i != lower_j
+        entries = np.arange(self.length)
+        self.face_pattern = (np.concatenate([lower_i, lower_j[off]]), np.concatenate([entries, entries[off]]),
+                             np.concatenate([lower_j, lower_i[off]]), 1.0 / np.concatenate([self.scale, self.scale[off]]))
 
     def unpack(self, entries: np.ndarray) -> np.ndarray:
         blocks = np.zeros((len(entries), self.size, self.size))
