@@ -263,7 +263,8 @@ def main(argv=None) -> int:
                           f"{summary['median_relative_gap']:.1e}"])
             print(f'{kind}: {name} done', flush=True)
     print(format_table(['problems', 'search', 'certified', 'spectra (median)', 's (median)', 'gap (median)'], table))
-    path = write_json(RESULTS_DIR / ('certificate_search_quick.json' if args.quick else 'certificate_search.json'), report)
+    name = 'certificate_search_quick.json' if args.quick else 'certificate_search.json'
+    path = write_json(RESULTS_DIR / name, report)
     print(f'wrote {path}')
     return 0
 

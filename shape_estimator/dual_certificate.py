@@ -163,7 +163,8 @@ class CandidateCertifier:
         # The projector onto {A^T d = 0, F d = 0} is P_A (I - F^T (F P_A F^T)^-1 F P_A), with
         # P_A the projector onto null(A^T); F P_A F^T = F F^T - (F A) (A^T A)^-1 (F A)^T.
         FA = F @ self._A
-        face_gram = self._face_map_gram(moment_u, localizing_u, constrained) - (FA @ self._gram_inverse @ FA.T).toarray()
+        face_gram = (self._face_map_gram(moment_u, localizing_u, constrained)
+                     - (FA @ self._gram_inverse @ FA.T).toarray())
         # The face equations are dependent (a few zero eigenvalues): a tiny ridge keeps the
         # Cholesky factor defined; along those directions P_A F^T is ~0, so nothing changes.
         face_gram += np.eye(len(face_gram)) * (1e-11 * np.trace(face_gram) / len(face_gram) + 1e-300)
@@ -304,7 +305,8 @@ class _BlockLayout:
         off = lower_i != lower_j
         entries = np.arange(self.length)
         self.face_pattern = (np.concatenate([lower_i, lower_j[off]]), np.concatenate([entries, entries[off]]),
-                             np.concatenate([lower_j, lower_i[off]]), 1.0 / np.concatenate([self.scale, self.scale[off]]))
+                             np.concatenate([lower_j, lower_i[off]]),
+                             1.0 / np.concatenate([self.scale, self.scale[off]]))
 
     def unpack(self, entries: np.ndarray) -> np.ndarray:
         blocks = np.zeros((len(entries), self.size, self.size))
