@@ -39,11 +39,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.bench_camera_rate import car_problems  # noqa: E402
 from bench.common import RESULTS_DIR, format_table, machine_info, median, write_json  # noqa: E402
 from shape_estimator import ShapeProblem, ShapeSharp, ShapeStar  # noqa: E402
+from shape_estimator.certificate import relative_gap  # noqa: E402
 from shape_estimator.models import load_model  # noqa: E402
 from shape_estimator.resources import resolve_share_path  # noqa: E402
 from shape_estimator.synth import SceneConfig, generate_scene  # noqa: E402
 
 CG_ITERATIONS = 30
+GAP_TOLERANCE = 1e-3   # Shape*'s default gap_tolerance
 
 
 def recorded_candidates(solver: ShapeStar, run) -> list[dict]:
@@ -213,18 +215,17 @@ def run_search(name, certifier, record, budget):
         start = record['start'] if name == 'lbfgs' else own_projection_start(relaxation, record)
         found = certifier.certify(q, coefficients, rotation, max_evaluations=budget, start=start,
                                   target_gap=record['target'], stall_check=False)
-        dual, spectra, objective, scale = found.dual, found.evaluations, found.objective, None
+        dual, spectra, objective = found.dual, found.evaluations, found.objective
     else:
         face = certifier.face(q, coefficients, rotation, record['start'])
         search = douglas_rachford if name == 'douglas_rachford' else gauss_newton_cg
         dual, spectra, products = search(certifier, face, record['target'], budget)
         objective = face.objective
     seconds = time.perf_counter() - tic
-    lower = relaxation.valid_lower_bound(q, dual)
-    scale = max(abs(objective), 1e-6 * abs(float(q[0])))
-    gap = (objective - lower) / scale
+    # judged as Shape* judges its estimates: eq. (24) with the floor of certificate.relative_gap
+    gap = relative_gap(objective, relaxation.valid_lower_bound(q, dual), float(q[0]))
     return dict(spectra=spectra, hessian_products=products, seconds=seconds, relative_gap=float(gap),
-                certified=bool(gap <= 1e-3))
+                certified=bool(gap <= GAP_TOLERANCE))
 
 
 def main(argv=None) -> int:
