@@ -121,10 +121,12 @@ class FaceBlocks:
 
     def charge(self, blocks) -> float:
         """What the negative eigenvalues cost the bound (as valid_lower_bound charges them)."""
+        return self.charge_of_spectra([np.linalg.eigvalsh(b) for b in blocks])
+
+    def charge_of_spectra(self, spectra) -> float:
         bounds = (self.relaxation.moment_trace_bound, self.relaxation.localizing_trace_bound,
                   self.relaxation.localizing_trace_bound)
-        return sum(float(np.sum(np.maximum(-np.linalg.eigvalsh(b)[:, 0], 0.0))) * t
-                   for b, t in zip(blocks, bounds) if len(b))
+        return sum(float(np.sum(np.maximum(-lam[:, 0], 0.0))) * t for lam, t in zip(spectra, bounds) if len(lam))
 
 
 def douglas_rachford(certifier, face, target, budget):
@@ -161,8 +163,7 @@ def gauss_newton_cg(certifier, face, target, budget):
             negative.append((Q * low[:, None, :]) @ np.swapaxes(Q, 1, 2))
             weights.append(divided)
         value = 0.5 * sum(float(np.sum(np.minimum(v, 0.0) ** 2)) for v in values)
-        charge = blocks.charge(blocks.split(d))
-        return value, charge, vectors, negative, weights
+        return value, blocks.charge_of_spectra(values), vectors, negative, weights
 
     value, charge, vectors, negative, weights = analyse(d)
     spectra += 1
