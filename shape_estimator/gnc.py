@@ -16,7 +16,7 @@ import numpy as np
 
 from .certificate import Certificate
 from .estimate import Estimate
-from .local import altern
+from .local import altern, projection_jacobian
 from .rotations import exp_so3
 from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .shape_star import ShapeStar
@@ -81,12 +81,8 @@ def gauss_newton_step(problem: ShapeProblem, rotation, coefficients, steps: int 
     damping = 1e-4
     for _ in range(steps):
         rotated = (c @ flat_basis).reshape(N, 3) @ R.T                  # (N, 3): R S_i
-        # de_i/d omega = Pi [R S_i]_x ; de_i/dc_k = -Pi R D_ki ; both centred like e.
-        jac = np.zeros((N, 2, 3 + K))
-        jac[:, 0, 1], jac[:, 0, 2] = -Pi[0, 0] * rotated[:, 2], Pi[0, 0] * rotated[:, 1]
-        jac[:, 1, 0], jac[:, 1, 2] = Pi[1, 1] * rotated[:, 2], -Pi[1, 1] * rotated[:, 0]
-        jac[:, :, 3:] = -(D @ (Pi @ R).T).transpose(1, 2, 0)
-        flat = jac.reshape(N, -1)
+        # centred like e (the translation of eq. (15) depends on R and c too)
+        flat = projection_jacobian(D, rotated, Pi, R).reshape(N, -1)
         flat = (flat - share @ flat) * sqrt_w[:, None]
         jac = flat.reshape(2 * N, 3 + K)
         gram = jac.T @ jac

@@ -81,6 +81,20 @@ def altern(problem: NormalizedProblem, coefficients=None, rotation=None, upper=n
     return LocalSolution(c, R, problem.objective(R, c), iterations)
 
 
+def projection_jacobian(basis, rotated, projection, rotation) -> np.ndarray:
+    """(N, 2, 3 + K): the Jacobian of the residuals e_i = z_i - Pi R S_i in (omega, c) for the
+    perturbation R <- exp([omega]_x) R, with ``rotated`` = R S_i (N x 3) and Pi diagonal:
+    d(Pi [omega]_x R S_i)/d omega = -Pi [R S_i]_x, so de_i/d omega = Pi [R S_i]_x (the first two
+    rows of the skew matrix), and de_i/dc_k = -Pi R D_ki."""
+    K, N = basis.shape[:2]
+    sx, sy = projection[0, 0], projection[1, 1]
+    jac = np.zeros((N, 2, 3 + K))
+    jac[:, 0, 1], jac[:, 0, 2] = -sx * rotated[:, 2], sx * rotated[:, 1]
+    jac[:, 1, 0], jac[:, 1, 2] = sy * rotated[:, 2], -sy * rotated[:, 0]
+    jac[:, :, 3:] = -(basis.reshape(K * N, 3) @ (projection @ rotation).T).reshape(K, N, 2).transpose(1, 2, 0)
+    return jac
+
+
 def _jacobian(problem: NormalizedProblem, coefficients, rotation):
     """Weighted residuals e_i = sqrt(w_i) (z_i - Pi R S_i) and their Jacobian in (omega, c),
     for the perturbation R <- exp([omega]_x) R."""
@@ -88,15 +102,8 @@ def _jacobian(problem: NormalizedProblem, coefficients, rotation):
     Pi = problem.projection
     rotated = _shape(problem, coefficients) @ rotation.T                     # (N, 3): R S_i
     residuals = (problem.keypoints - rotated @ Pi.T) * sqrt_w[:, None]
-    # d(Pi [omega]_x R S_i)/d omega = -Pi [R S_i]_x, so de/d omega = Pi [R S_i]_x (the first
-    # two rows of the skew matrix, Pi being diagonal).
-    K, N = problem.basis.shape[:2]
-    jac = np.zeros((N, 2, 3 + K))
-    jac[:, 0, 1], jac[:, 0, 2] = -Pi[0, 0] * rotated[:, 2], Pi[0, 0] * rotated[:, 1]
-    jac[:, 1, 0], jac[:, 1, 2] = Pi[1, 1] * rotated[:, 2], -Pi[1, 1] * rotated[:, 0]
-    jac[:, :, 3:] = -(problem.basis.reshape(K * N, 3) @ (Pi @ rotation).T).reshape(K, N, 2).transpose(1, 2, 0)
-    jac *= sqrt_w[:, None, None]
-    return residuals.ravel(), jac.reshape(2 * N, 3 + K)
+    jac = projection_jacobian(problem.basis, rotated, Pi, rotation) * sqrt_w[:, None, None]
+    return residuals.ravel(), jac.reshape(-1, 3 + problem.num_shapes)
 
 
 def box_quadratic_minimum(gram, gradient, lower, upper):
