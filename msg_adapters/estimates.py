@@ -25,10 +25,11 @@ NAN = float('nan')
 
 
 def level_of(result: DetectionResult) -> bytes:
-    """OK: certified; WARN: estimated but not certified; ERROR: rejected or failed."""
+    """OK: an estimate to trust (DetectionResult.trusted); WARN: estimated but suspect;
+    ERROR: rejected or failed."""
     if not result.ok:
         return ERROR
-    return OK if result.certified else WARN
+    return OK if result.trusted else WARN
 
 
 def _number(value) -> str:

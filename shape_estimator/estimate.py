@@ -50,3 +50,14 @@ class Estimate:
             result['weights'] = [float(v) for v in self.weights]
             result['iterations'] = int(self.iterations)
         return result
+
+
+def estimate_from_normalized(normalized, coefficients_n, rotation, certificate,
+                             solver: str, elapsed: float, **extra) -> Estimate:
+    """Map a solution of a NormalizedProblem back to the caller's units (eq. (15) for the translation)."""
+    problem = normalized.problem
+    coefficients = normalized.to_caller_coefficients(coefficients_n)
+    translation = problem.optimal_translation(rotation, coefficients)
+    return Estimate(rotation=np.asarray(rotation), translation=translation, coefficients=coefficients,
+                    objective=problem.objective(rotation, translation, coefficients),
+                    certificate=certificate, solver=solver, solve_time_s=elapsed, **extra)

@@ -15,12 +15,11 @@ import time
 import numpy as np
 
 from .certificate import Certificate
-from .estimate import Estimate
+from .estimate import Estimate, estimate_from_normalized
 from .local import altern, projection_jacobian
 from .rotations import exp_so3
 from .problem import NormalizedProblem, ProblemError, ShapeProblem, validate_basis, validate_parameters
 from .shape_star import ShapeStar
-from .solvers import estimate_from_normalized
 
 INNER_SOLVERS = ('local', 'shape_star')
 # Noise-bound multipliers of the continuation retried after a collapse (loose to exact).

@@ -3,16 +3,19 @@
 They are fast and certify nothing. Shape* uses :func:`refine` to polish its rounded
 solution; Shape# can use them as its inner solver; the benchmarks use :func:`altern` as
 the "Altern" baseline of Zhou et al. (alternating minimization from the mean shape,
-ref. [49] of Yang & Carlone 2020).
+ref. [49] of Yang & Carlone 2020); :class:`Altern` is that baseline as a registered solver.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from .problem import NormalizedProblem
+from .certificate import Certificate
+from .estimate import Estimate, estimate_from_normalized
+from .problem import NormalizedProblem, ShapeProblem, validate_basis, validate_parameters
 from .rotations import exp_so3, random_rotation, rotation_from_two_rows
 
 
@@ -209,3 +212,30 @@ def multistart(problem: NormalizedProblem, starts: int, rng: np.random.Generator
         if best is None or solution.objective < best.objective:
             best = solution
     return best
+
+
+class Altern:
+    """Baseline "Altern" (Zhou et al., ref. [49] of Yang & Carlone 2020): alternating
+    minimization of eq. (11) from the mean shape, R by projection and c by NNLS, then a
+    Levenberg-Marquardt polish. Local: it certifies nothing."""
+
+    name = 'altern'
+
+    def __init__(self, basis, alpha: float = 0.0, sx: float = 1.0, sy: float = 1.0,
+                 max_iterations: int = 200):
+        self.basis = validate_basis(basis)
+        self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
+        self.max_iterations = int(max_iterations)
+
+    def solve(self, keypoints, weights=None) -> Estimate:
+        problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
+        return self.solve_problem(problem)
+
+    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+        start = time.perf_counter()
+        normalized = NormalizedProblem.from_problem(problem)
+        coarse = altern(normalized, upper=np.inf, max_iterations=self.max_iterations)
+        local = refine(normalized, coarse.coefficients, coarse.rotation, upper=np.inf)
+        return estimate_from_normalized(normalized, local.coefficients, local.rotation,
+                                        Certificate.none('local solver: no certificate'), self.name,
+                                        time.perf_counter() - start, iterations=coarse.iterations)

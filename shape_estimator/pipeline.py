@@ -165,6 +165,11 @@ class DetectionResult:
         return self.ok and bool(self.estimate.certificate.certified)
 
     @property
+    def trusted(self) -> bool:
+        """Whether the published status is OK (trust the estimate) rather than WARN (suspect)."""
+        return self.certified
+
+    @property
     def depth(self) -> float:
         return float(self.position[2]) if self.metric else float('nan')
 
