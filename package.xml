@@ -21,9 +21,12 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- Not in rosdep's Debian keys: install with pip (see requirements.txt). -->
-  <exec_depend>python3-cvxpy-pip</exec_depend>
+  <!-- Not in rosdep's database (ros/rosdistro rosdep/python.yaml): pip packages whose keys this
+       package defines in rosdep/shape_estimator.yaml (register that file, see its header).
+       SCS: Shape*'s SDP; HiGHS and Clarabel: the branch and bound; rosbags: bag tools. -->
   <exec_depend>python3-scs-pip</exec_depend>
+  <exec_depend>python3-highspy-pip</exec_depend>
+  <exec_depend>python3-clarabel-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
