@@ -221,8 +221,10 @@ class ShapeSharp:
         unknowns = problem.num_shapes + 5
         return 2 * kept < unknowns + max(4, unknowns // 2)
 
-    def solve_problem(self, problem: ShapeProblem) -> Estimate:
-        start = time.perf_counter()
+    def graduated(self, problem: ShapeProblem):
+        """Algorithm 1 with the collapse retry, without the final Shape* solve: (GNC weights,
+        (R, c) in caller units, iterations). Also the GNC hypothesis of
+        shape_estimator.perspective.CameraShapeSharp."""
         noise_sq = self.noise_bound ** 2
         weights, state, iterations, cost = self._gnc_pass(problem, noise_sq, np.ones_like(problem.weights), None)
         if self.retry_on_collapse and self._collapsed(problem, weights):
@@ -238,6 +240,11 @@ class ShapeSharp:
                     retry_weights = np.where(retry_weights > self.inlier_threshold, 1.0, 0.0)
             if retry_state is not None and retry_cost < cost:
                 weights, state, cost = retry_weights, retry_state, retry_cost
+        return weights, state, iterations
+
+    def solve_problem(self, problem: ShapeProblem) -> Estimate:
+        start = time.perf_counter()
+        weights, state, iterations = self.graduated(problem)
         inliers = (weights > self.inlier_threshold) & (problem.weights > 0)
         if self._collapsed(problem, weights):
             return self._uncertified(problem, weights, inliers, iterations, state, start,

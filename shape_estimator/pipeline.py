@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from .camera import Intrinsics, MetricPose, image_plane_pose, metric_pose
 from .detections import Detection, Frame
 from .estimate import Estimate
+from .perspective import CameraEstimate, CameraShapeSharp
 from .problem import ProblemError, minimum_visible_keypoints
 from .solvers import BNB_SOLVERS, ROBUST_SOLVERS, SDP_CERTIFIED_SOLVERS, SOLVERS, make_solver
 
@@ -80,6 +81,7 @@ class PipelineConfig:
     min_visible_keypoints: int = 0       # 0: the least that determines the unknowns
     max_pixel_coordinate: float = 1e5    # |u|, |v| above this are rejected as nonsense
     coefficient_output: str = 'normalized'
+    shape_prior: float = 1.0             # shape_sharp: weight of the prior toward the mean shape (0 = none)
     intrinsics: Intrinsics | None = None
     solver_options: tuple = ()           # extra (name, value) pairs passed to the solver as is
 
@@ -105,6 +107,8 @@ class PipelineConfig:
             raise ProblemError('min_visible_keypoints', f'must be >= 0, got {self.min_visible_keypoints}')
         if not self.max_pixel_coordinate > 0:
             raise ProblemError('max_pixel_coordinate', f'must be > 0, got {self.max_pixel_coordinate}')
+        if not (np.isfinite(self.shape_prior) and self.shape_prior >= 0):
+            raise ProblemError('shape_prior', f'must be >= 0, got {self.shape_prior}')
         if self.coefficient_output not in COEFFICIENT_OUTPUTS:
             raise ProblemError('coefficient_output', f'unknown convention {self.coefficient_output!r}; '
                                f'choose one of {", ".join(COEFFICIENT_OUTPUTS)}')
@@ -119,6 +123,10 @@ class PipelineConfig:
         if self.solver in SDP_CERTIFIED_SOLVERS:
             arguments.update(gap_tolerance=self.gap_tolerance, sdp_fallback=bool(self.sdp_fallback),
                              certify_evaluations=int(self.certify_evaluations))
+        if self.solver == CameraShapeSharp.name:
+            # Shape# through the camera (shape_estimator.perspective): the intrinsics set the scales.
+            del arguments['sx'], arguments['sy']
+            arguments.update(intrinsics=self.intrinsics, shape_prior=self.shape_prior)
         if self.solver in BNB_SOLVERS:
             arguments['epsilon'] = self.gap_tolerance      # the branch and bound's relative gap
         if self.solver in SDP_CERTIFIED_SOLVERS | BNB_SOLVERS and self.certify_time_limit_s > 0:
@@ -155,6 +163,7 @@ class DetectionResult:
     visible: int = 0
     inliers: int = 0
     solve_ms: float = 0.0
+    suspect: str = ''
 
     @property
     def ok(self) -> bool:
@@ -166,8 +175,10 @@ class DetectionResult:
 
     @property
     def trusted(self) -> bool:
-        """Whether the published status is OK (trust the estimate) rather than WARN (suspect)."""
-        return self.certified
+        """Whether the published status is OK (trust the estimate) rather than WARN (``suspect``
+        says why): for shape_sharp, an estimate whose consensus is decisive and unambiguous
+        (shape_estimator.perspective.CameraShapeSharp); for the other solvers, a certified one."""
+        return self.ok and not self.suspect
 
     @property
     def depth(self) -> float:
@@ -209,7 +220,10 @@ class EstimationPipeline:
                 self._solvers[category] = reused
                 continue
             try:
-                solver = make_solver(config.solver, model.shapes, **arguments)
+                if config.solver == CameraShapeSharp.name:
+                    solver = CameraShapeSharp(model.shapes, **arguments)
+                else:
+                    solver = make_solver(config.solver, model.shapes, **arguments)
             except TypeError as error:
                 raise ProblemError('solver', f'{config.solver} does not take these options: {error}') from None
             except ProblemError as error:
@@ -253,6 +267,8 @@ class EstimationPipeline:
             return self._error(detection, f'{self.config.solver} failed: {type(error).__name__}: {error}')
         solve_ms = (time.perf_counter() - start) * 1e3
         try:
+            if isinstance(estimate, CameraEstimate):
+                return self._camera_result(detection, weights, estimate, solve_ms)
             return self._result(detection, keypoints, weights, estimate, solve_ms)
         except ProblemError as error:
             return self._error(detection, str(error), solve_ms)
@@ -328,7 +344,38 @@ class EstimationPipeline:
             estimate=estimate, position=position, quaternion=Rotation.from_matrix(rotation).as_quat(),
             keypoints_camera=keypoints_camera, coefficients=published, scale=scale,
             metric=intrinsics is not None, units=units, perspective=perspective,
-            visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(used)), solve_ms=solve_ms)
+            visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(used)), solve_ms=solve_ms,
+            suspect='' if estimate.certificate.certified else 'not certified')
+
+    def _camera_result(self, detection, weights, found: CameraEstimate, solve_ms: float) -> DetectionResult:
+        """A CameraShapeSharp estimate: metric in the camera optical frame with intrinsics, else
+        the image-plane pose of its weak-perspective form."""
+        model = self.models[detection.category]
+        estimate = found.weak
+        if not (np.all(np.isfinite(found.coefficients)) and np.all(np.isfinite(found.rotation))
+                and np.all(np.isfinite(found.position)) and np.isfinite(found.scale) and found.scale > 0):
+            raise ProblemError('estimate', f'{estimate.solver} returned a non-finite estimate')
+        if found.metric:
+            units_factor = METRES_PER_UNIT.get(model.units, 1.0)
+            units = 'm' if model.units in METRES_PER_UNIT else model.units
+            rotation, position = found.rotation, found.position * units_factor
+            keypoints_camera = (np.tensordot(found.coefficients, model.shapes, axes=1) @ rotation.T
+                                + found.position) * units_factor
+            perspective = MetricPose(rotation, position, found.start_position * units_factor, True,
+                                     found.reprojection_rms_px, f'perspective fit from the {found.source} hypothesis')
+        else:
+            rotation, position = image_plane_pose(estimate.rotation, estimate.translation)
+            keypoints_camera = estimate.shape(model.shapes) @ rotation.T + position
+            units, perspective = 'px', None
+        scale = found.scale
+        published = found.coefficients if self.config.coefficient_output == 'normalized' else estimate.coefficients
+        return DetectionResult(
+            index=detection.index, category=detection.category, solver=estimate.solver,
+            estimate=estimate, position=position, quaternion=Rotation.from_matrix(rotation).as_quat(),
+            keypoints_camera=keypoints_camera, coefficients=published, scale=scale,
+            metric=found.metric, units=units, perspective=perspective,
+            visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(estimate.inliers)),
+            solve_ms=solve_ms, suspect=found.suspect)
 
     def _error(self, detection: Detection, message: str, solve_ms: float = 0.0) -> DetectionResult:
         return DetectionResult(index=detection.index, category=detection.category, solver=self.config.solver,

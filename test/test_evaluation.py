@@ -17,7 +17,7 @@ from shape_estimator.evaluation import (EstimatedDetection, EstimatedFrame, Trut
                                         inlier_precision_recall, match_frames, shape_error)
 from shape_estimator.pipeline import DetectionResult, EstimationPipeline, FrameResult, PipelineConfig
 from shape_estimator.rotations import exp_so3
-from shape_estimator.solvers import make_solver
+from shape_estimator.perspective import CameraShapeSharp
 from test_bag import regenerate_scenes, small_model, write_small_model
 
 RATES = (0.0, 0.25)
@@ -113,11 +113,12 @@ def test_offline_evaluation_agrees_with_solving_the_scenes_directly(workspace, w
     scenes = regenerate_scenes(small_model(), SEED, RATES, FRAMES_PER_RATE, camera='weak', noise_px=0.5)
     assert len(rows) == len(scenes)
     shapes = small_model().shapes
-    solver = make_solver('shape_sharp', shapes, noise_bound=NOISE_BOUND)
+    # The pipeline's shape_sharp: Shape# through the camera (here weak perspective).
+    solver = CameraShapeSharp(shapes, NOISE_BOUND)
     for row, (scene,) in zip(rows, scenes):
         # The bag carries float32 pixels; the direct solve sees the same values.
         keypoints = scene.keypoints.astype(np.float32).astype(float)
-        estimate = solver.solve(keypoints, scene.weights)
+        estimate = solver.solve(keypoints, scene.weights).weak
         truth = scene.truth
         coefficients = estimate.coefficients / estimate.coefficients.sum()
         expected = {

@@ -1,0 +1,646 @@
+"""Full-perspective pose and shape of an exemplar model: the geometry a real camera has.
+
+Shape* and Shape# solve the weak-perspective problem eq. (11). Through a pinhole camera
+with known intrinsics the image of a car 8 to 25 m away differs from weak perspective by a
+few pixels, and with ~20 visible keypoints that model error decides the inlier set and the
+flip (Necker) ambiguity of nearly planar subsets. This module holds the pieces that work on
+the perspective image itself:
+
+- :func:`perspective_residuals` and :func:`refine`: Levenberg-Marquardt over the rotation
+  (R <- exp([omega]_x) R), the position p (metres, camera optical frame) and the shape
+  coefficients c of the metric shape S(c) = sum_k c_k B_k with c >= 0 and sum_k c_k = 1 (the
+  exemplar convention of shape_estimator.camera: the perspective image fixes the size of the
+  object only together with its distance, and sum c = 1 removes that freedom), with an
+  optional quadratic prior lambda |c - c_mean|^2 toward the category mean (quadratic in c, the
+  same kind of term as the lasso of eq. (11));
+- :func:`truncated_cost`: the truncated least squares cost eq. (27) of the perspective
+  residuals, which scores hypotheses on all visible keypoints;
+- :func:`reflection_twins`: the rotations that weak perspective cannot tell apart from a
+  given one for a (nearly) planar point set;
+- :func:`consensus_pose`: minimal-sample hypotheses (P3P on the mean shape, OpenCV's
+  solvePnPRansac with SOLVEPNP_AP3P);
+- :func:`weak_perspective_keypoints`: keypoints corrected to the weak-perspective image of the
+  estimate (POSIT's correction), on which eq. (11) holds up to the pixel noise, so that Shape*
+  certifies the shape and rotation on them.
+
+Conventions: rotations map model to camera coordinates (REP-103 optical frame: x right, y
+down, z forward); keypoints in pixels; positions in the model's units (metres for the
+shipped models).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics, weak_perspective_position
+from .certificate import Certificate, relative_gap
+from .estimate import Estimate
+from .problem import ProblemError, ShapeProblem, validate_basis
+from .rotations import exp_so3, rotation_angle_deg
+
+# Depths below this fraction of the object's mean depth make a step invalid (behind or at
+# the camera plane).
+MIN_DEPTH_FRACTION = 1e-3
+
+
+@dataclass(frozen=True)
+class PerspectiveFit:
+    """A perspective estimate: rotation (3 x 3, model -> camera), position (3,), coefficients
+    (K,) summing to 1, residuals (N, 2) pixels of every keypoint (visible or not), and the value
+    of the objective refine minimized (weighted squared residuals of the points used plus the
+    prior)."""
+
+    rotation: np.ndarray
+    position: np.ndarray
+    coefficients: np.ndarray
+    residuals: np.ndarray
+    objective: float
+
+    def residual_norms_sq(self) -> np.ndarray:
+        return np.einsum('ij,ij->i', self.residuals, self.residuals)
+
+
+@dataclass(frozen=True)
+class ImageModel:
+    """How camera-frame points X_i = R S_i + p become pixels: the pinhole of ``intrinsics``
+    (u = f_x X / Z_i + c_x), or, with ``weak``, weak perspective (eq. (10)): every point at the
+    depth p_z of the model origin, u = f_x X / p_z + c_x, so that s = f_x / p_z."""
+
+    intrinsics: Intrinsics
+    weak: bool = False
+
+    @classmethod
+    def weak_perspective(cls) -> 'ImageModel':
+        """Weak perspective in pixels: f = 1, no offset (p = (t_u / s, t_v / s, 1 / s))."""
+        return cls(Intrinsics(1.0, 1.0, 0.0, 0.0), weak=True)
+
+    def depths(self, camera_points: np.ndarray, position) -> np.ndarray:
+        return np.full(len(camera_points), float(position[2])) if self.weak else camera_points[:, 2]
+
+
+def metric_shape(basis: np.ndarray, coefficients) -> np.ndarray:
+    """S(c) = sum_k c_k B_k, (N, 3)."""
+    return np.tensordot(np.asarray(coefficients, dtype=float), basis, axes=1)
+
+
+def perspective_residuals(rotation, position, shape, keypoints, image: ImageModel) -> np.ndarray:
+    """(N, 2) pixel residuals of the image of R S_i + p against the keypoints; rows of points
+    at or behind the camera plane are inf."""
+    camera = shape @ np.asarray(rotation).T + np.asarray(position)
+    depth = image.depths(camera, position)
+    intrinsics = image.intrinsics
+    with np.errstate(divide='ignore', invalid='ignore'):
+        u = intrinsics.fx * camera[:, 0] / depth + intrinsics.cx
+        v = intrinsics.fy * camera[:, 1] / depth + intrinsics.cy
+    residuals = np.column_stack([u, v]) - keypoints
+    residuals[depth <= MIN_DEPTH_FRACTION * max(float(np.mean(np.abs(depth))), 1e-12)] = np.inf
+    return residuals
+
+
+def truncated_cost(residuals_sq: np.ndarray, mask: np.ndarray, bound_sq: float) -> float:
+    """eq. (27) without the lasso term: sum over the masked keypoints of min(r_i^2, cbar^2)."""
+    return float(np.sum(np.minimum(residuals_sq[mask], bound_sq)))
+
+
+def _simplex_directions(count: int) -> np.ndarray:
+    """An orthonormal basis (count x count-1) of {x : sum x = 0}: steps that keep sum c fixed."""
+    if count <= 1:
+        return np.zeros((count, 0))
+    basis, _ = np.linalg.qr(np.eye(count)[:, :-1] - 1.0 / count)
+    return basis
+
+
+def refine(rotation, position, coefficients, keypoints, weights, basis, image: ImageModel,
+           prior_weight: float = 0.0, fit_shape: bool = True, iterations: int = 15) -> PerspectiveFit:
+    """Levenberg-Marquardt on sum_i w_i |pi(R S_i(c) + p) - z_i|^2 + prior_weight |c - 1/K|^2
+    over (R, p) and, with fit_shape, c on the simplex {c >= 0, sum c = 1}.
+
+    The coefficient step is taken in the directions that keep the sum (an orthonormal basis of
+    sum = 0 over the free coefficients); a step that would make a coefficient negative is
+    shortened to stop at 0, and a coefficient at 0 is freed again only when the gradient moves
+    mass onto it. Never increases the objective. weights: (N,) >= 0 (0 = not used)."""
+    basis = np.asarray(basis, dtype=float)
+    K, N = basis.shape[:2]
+    R = np.asarray(rotation, dtype=float)
+    p = np.asarray(position, dtype=float).copy()
+    c = np.clip(np.asarray(coefficients, dtype=float), 0.0, None)
+    c = c / c.sum() if c.sum() > 0 else np.full(K, 1.0 / K)
+    mean = np.full(K, 1.0 / K)
+    used = np.flatnonzero(weights > 0)
+    sqrt_w = np.sqrt(weights[used])
+    z = keypoints[used]
+    B = basis[:, used, :]                                      # (K, n, 3)
+    fx, fy = image.intrinsics.fx, image.intrinsics.fy
+    prior_weight = float(prior_weight) if fit_shape else 0.0
+
+    def evaluate(R, p, c):
+        S = np.tensordot(c, B, axes=1)
+        r = perspective_residuals(R, p, S, z, image) * sqrt_w[:, None]
+        value = float(np.sum(r * r)) + prior_weight * float(np.sum((c - mean) ** 2))
+        return r, (value if np.isfinite(value) else np.inf)
+
+    r, value = evaluate(R, p, c)
+    damping = 1e-3
+    for _ in range(iterations):
+        S = np.tensordot(c, B, axes=1)
+        RS = S @ R.T
+        X = RS + p
+        inv_z = 1.0 / image.depths(X, p)
+        # d pi / d X, (n, 2, 3), and the derivative through the depth
+        dpi = np.zeros((len(used), 2, 3))
+        dpi[:, 0, 0] = fx * inv_z
+        dpi[:, 1, 1] = fy * inv_z
+        through_depth = np.column_stack([-fx * X[:, 0], -fy * X[:, 1]]) * (inv_z ** 2)[:, None]
+        dpi_dp = dpi.copy()
+        dpi_dp[:, :, 2] = through_depth          # the depth is Z_i = X_z (pinhole) or p_z (weak)
+        if not image.weak:
+            dpi = dpi_dp
+        # d X / d omega = -[R S_i]_x (R <- exp([omega]_x) R), d X / d p = I, d X / d c_k = R B_ki
+        skew = np.zeros((len(used), 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2] = RS[:, 2], -RS[:, 1]
+        skew[:, 1, 0], skew[:, 1, 2] = -RS[:, 2], RS[:, 0]
+        skew[:, 2, 0], skew[:, 2, 1] = RS[:, 1], -RS[:, 0]
+        blocks = [np.einsum('nij,njk->nik', dpi, skew), dpi_dp]
+        if fit_shape:
+            RB = np.einsum('ij,knj->nik', R, B)                 # (n, 3, K)
+            blocks.append(np.einsum('nij,njk->nik', dpi, RB))
+        jac = (np.concatenate(blocks, axis=2) * sqrt_w[:, None, None]).reshape(2 * len(used), -1)
+        residual = r.ravel()
+        gram = jac.T @ jac
+        gradient = jac.T @ residual
+        if fit_shape:
+            gram[6:, 6:] += prior_weight * np.eye(K)
+            gradient[6:] += prior_weight * (c - mean)
+            coefficient_gradient = gradient[6:]
+            positive = c > 0
+            free = positive | (coefficient_gradient < np.mean(coefficient_gradient[positive]))
+            directions = _simplex_directions(int(np.count_nonzero(free)))
+            reduction = np.zeros((6 + K, 6 + directions.shape[1]))
+            reduction[:6, :6] = np.eye(6)
+            reduction[6 + np.flatnonzero(free), 6:] = directions
+            gram_r = reduction.T @ gram @ reduction
+            gradient_r = reduction.T @ gradient
+        else:
+            reduction = None
+            gram_r, gradient_r = gram, gradient
+        scaling = np.diag(gram_r) + 1e-12
+        accepted = False
+        for _ in range(10):
+            try:
+                step_r = np.linalg.solve(gram_r + damping * np.diag(scaling), -gradient_r)
+            except np.linalg.LinAlgError:
+                damping *= 10.0
+                continue
+            predicted = -(gradient_r @ step_r + 0.5 * step_r @ gram_r @ step_r)
+            if predicted <= 1e-12 * max(value, 1e-300):
+                return _fit(R, p, c, basis, keypoints, image, value)
+            step = reduction @ step_r if fit_shape else step_r
+            R_new = exp_so3(step[:3]) @ R
+            p_new = p + step[3:6]
+            c_new = c
+            if fit_shape:
+                delta = step[6:]
+                shrinking = delta < 0
+                fraction = 1.0
+                if np.any(shrinking):
+                    fraction = min(1.0, float(np.min(c[shrinking] / -delta[shrinking])))
+                c_new = np.clip(c + fraction * delta, 0.0, None)
+                c_new = c_new / c_new.sum()
+            r_new, value_new = evaluate(R_new, p_new, c_new)
+            if value_new <= value:
+                R, p, c, r, value = R_new, p_new, c_new, r_new, value_new
+                damping = max(damping / 10.0, 1e-9)
+                accepted = True
+                break
+            damping *= 10.0
+        if not accepted:
+            break
+    return _fit(R, p, c, basis, keypoints, image, value)
+
+
+def _fit(R, p, c, basis, keypoints, image, value) -> PerspectiveFit:
+    residuals = perspective_residuals(R, p, metric_shape(basis, c), keypoints, image)
+    return PerspectiveFit(R, p, c, residuals, value)
+
+
+def reflection_twins(rotation, model_points) -> list:
+    """Rotations whose weak-perspective image of the given model points equals (nearly) that of
+    ``rotation``: with D = diag(1, 1, -1) (depth reversed) and M = I - 2 n n^T the mirror about a
+    plane through the points' centroid with normal n, D R M is a rotation and D R M S_i = D R S_i
+    for points in that plane, whose weak-perspective image is that of R S_i. n is the normal of
+    the points' best-fitting plane (exact twin for a planar set, the Necker reversal of a nearly
+    planar one)."""
+    points = np.asarray(model_points, dtype=float)
+    centred = points - points.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
+    mirror = np.eye(3) - 2.0 * np.outer(normal, normal)
+    return [np.diag([1.0, 1.0, -1.0]) @ np.asarray(rotation) @ mirror]
+
+
+def planarity(model_points) -> float:
+    """sigma_3 / sigma_1 of the centred points: 0 for a planar set."""
+    centred = np.asarray(model_points, dtype=float) - np.mean(model_points, axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    return float(singular[-1] / singular[0]) if singular[0] > 0 else 0.0
+
+
+def consensus_pose(model_points, keypoints, intrinsics: Intrinsics, bound_px: float,
+                   iterations: int = 500, seed: int = 0):
+    """Minimal-sample hypotheses: solvePnPRansac (SOLVEPNP_AP3P) of the model points against the
+    keypoints; returns (rotation, position) or None. OpenCV's RANSAC draws its samples from its
+    own generator; cv2.setRNGSeed makes the draw repeatable."""
+    if len(model_points) < 4:
+        return None
+    cv2.setRNGSeed(int(seed))
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            np.ascontiguousarray(model_points, dtype=np.float64).reshape(-1, 1, 3),
+            np.ascontiguousarray(keypoints, dtype=np.float64).reshape(-1, 1, 2),
+            intrinsics.matrix, None, iterationsCount=int(iterations), reprojectionError=float(bound_px),
+            confidence=0.999, flags=cv2.SOLVEPNP_AP3P)
+    except cv2.error:
+        return None
+    if not ok or inliers is None or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        return None
+    rotation, _ = cv2.Rodrigues(rvec)
+    return rotation, tvec.ravel()
+
+
+def weak_perspective_keypoints(rotation, position, shape, keypoints, image: ImageModel,
+                               mask: np.ndarray):
+    """POSIT's correction: each keypoint moved so that the estimate's weak-perspective image
+    (all points at the depth Z_ref of the masked points' centroid) fits it as the perspective
+    image did: z'_i - c = (z_i - c) Z_i / Z_ref, with Z_i the estimate's depth of point i.
+    Returns (corrected keypoints (N, 2), Z_ref). With these, eq. (10) holds for the estimate with
+    s = f_x / Z_ref and t = f p_xy / Z_ref + c, up to the residual of the perspective fit scaled
+    by Z_i / Z_ref. Under weak perspective the keypoints are returned as they are, Z_ref = p_z."""
+    if image.weak:
+        return np.array(keypoints, dtype=float), float(position[2])
+    camera = shape @ np.asarray(rotation).T + np.asarray(position)
+    depth = camera[:, 2]
+    reference = float(np.mean(camera[mask, 2]))
+    principal = np.array([image.intrinsics.cx, image.intrinsics.cy])
+    corrected = principal + (keypoints - principal) * (depth / reference)[:, None]
+    return corrected, reference
+
+
+def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples: int = 500, seed: int = 0,
+                               confidence: float = 0.999, batches: int = 6):
+    """Minimal-sample hypotheses under weak perspective (eq. (10)): the affine camera [A | t] of
+    4 model points in general position from their 4 keypoints, projected to the nearest scaled
+    rotation s [r_1; r_2] (r_1, r_2 orthonormal: the two rows of U V^T of A = U Sigma V^T, s the
+    mean singular value). Draws batches of ``samples`` until the usual RANSAC stopping rule
+    (an all-inlier sample drawn with ``confidence``, given the best support so far) or
+    ``batches`` batches. Returns (rotation, scale, translation (2,)) of the hypothesis with the
+    most keypoints within bound_px (ties: the lower truncated cost), or None."""
+    points = np.asarray(model_points, dtype=float)
+    pixels = np.asarray(keypoints, dtype=float)
+    n = len(points)
+    if n < 4:
+        return None
+    rng = np.random.default_rng(seed)
+    bound_sq = bound_px ** 2
+    size = np.max(np.abs(points - points.mean(axis=0)))
+    best, best_key, drawn = None, None, 0
+    for _ in range(batches):
+        picks = np.argsort(rng.random((samples, n)), axis=1)[:, :4]               # 4 distinct points each
+        drawn += samples
+        design = np.concatenate([points[picks], np.ones((samples, 4, 1))], axis=2)  # (samples, 4, 4)
+        conditioned = np.abs(np.linalg.det(design)) > 1e-6 * size ** 3
+        if np.any(conditioned):
+            solution = np.linalg.solve(design[conditioned], pixels[picks[conditioned]])  # (m, 4, 2)
+            affine = np.transpose(solution[:, :3, :], (0, 2, 1))                          # (m, 2, 3)
+            translation = solution[:, 3, :]
+            u, sigma, vt = np.linalg.svd(affine, full_matrices=False)
+            rows = u @ vt                                                                  # (m, 2, 3)
+            scale = sigma.mean(axis=1)
+            image = scale[:, None, None] * np.einsum('mij,nj->mni', rows, points) + translation[:, None, :]
+            residuals_sq = np.sum((image - pixels) ** 2, axis=2)
+            support = np.count_nonzero(residuals_sq < bound_sq, axis=1)
+            cost = np.sum(np.minimum(residuals_sq, bound_sq), axis=1)
+            index = int(np.lexsort((cost, -support))[0])
+            key = (-int(support[index]), float(cost[index]))
+            if best_key is None or key < best_key:
+                r1, r2 = rows[index]
+                best = (np.vstack([r1, r2, np.cross(r1, r2)]), float(scale[index]), translation[index])
+                best_key = key
+        if best_key is not None:
+            all_inliers = (-best_key[0] / n) ** 4
+            if all_inliers >= 1.0 or (all_inliers > 0.0 and
+                                      drawn >= np.log(1.0 - confidence) / np.log(1.0 - all_inliers)):
+                break
+    return best
+
+
+# ---------------------------------------------------------------------------- the solver
+# Rounds of "fit on the inliers, re-score every visible keypoint" before giving up on a fixed point.
+READMISSION_ROUNDS = 6
+# Fewest keypoints a robust fit is run on (the prior keeps the shape determined).
+MIN_FIT_POINTS = 4
+# Inliers that determine the 6 pose unknowns twice over: fewer, and the consensus is not
+# decisive (GNC adds its hypothesis) and the estimate is published as suspect. Measured on the
+# car (perspective, 30 views per rate): 6 flags every failure up to 70 % outliers and 3-27 % of
+# the good estimates at 70 %; the model's K + 5 rule (9 for the car) flags all at 60 %.
+TRUSTED_SUPPORT = 6
+# Re-estimates of the noise level that weighs the shape prior in the final fit.
+PRIOR_ROUNDS = 2
+# Hypotheses whose rotations differ by more than this are different answers (degrees).
+DISTINCT_ROTATION_DEG = 30.0
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """A start: where it came from, rotation, position, coefficients (sum 1)."""
+
+    source: str
+    rotation: np.ndarray
+    position: np.ndarray
+    coefficients: np.ndarray
+
+
+@dataclass(frozen=True)
+class RobustFit:
+    """A hypothesis after robust refinement: the fit, its inliers (visible keypoints within the
+    noise bound) and its truncated cost eq. (27) over all visible keypoints (prior included)."""
+
+    source: str
+    fit: PerspectiveFit
+    inliers: np.ndarray
+    cost: float
+
+
+
+def _weak_position(translation, scale: float) -> np.ndarray:
+    """The position of ImageModel.weak_perspective whose image is s R S + t."""
+    return np.array([translation[0] / scale, translation[1] / scale, 1.0 / scale])
+
+
+@dataclass(frozen=True)
+class CameraEstimate:
+    """What CameraShapeSharp returns for one detection.
+
+    rotation (model -> camera), position (the model origin in the camera frame, model units;
+    with no intrinsics (t_u / s, t_v / s, 1 / s), see ImageModel.weak_perspective), coefficients (K, sum 1: the metric
+    shape S(c)), scale (pixels per model unit at the inliers' mean depth, s of eq. (10));
+    weak: the same estimate as an Estimate of eq. (11) (rotation, translation in pixels,
+    coefficients s c) on the keypoints corrected to weak perspective, with inliers and the
+    certificate of that problem; source: the hypothesis that won; suspect: why the estimate
+    should not be trusted ('' when nothing is suspicious); reprojection_rms_px over the
+    inliers; start_position: the winning hypothesis' position before refinement.
+    """
+
+    rotation: np.ndarray
+    position: np.ndarray
+    coefficients: np.ndarray
+    scale: float
+    weak: Estimate
+    source: str
+    suspect: str
+    reprojection_rms_px: float
+    start_position: np.ndarray
+    metric: bool
+
+
+class CameraShapeSharp:
+    """Shape# through a camera: outlier-robust pose and shape of an exemplar model (a metric
+    shape S(c) with c >= 0, sum c = 1) from one detection, without an initial guess. With
+    intrinsics it works on the pinhole image; without, on weak perspective (eq. (10)).
+
+    1. Hypotheses: minimal samples on the category's mean shape (P3P, solvePnPRansac with
+       SOLVEPNP_AP3P; without intrinsics 4-point affine cameras), and Shape#'s GNC
+       (Algorithm 1 on eq. (11), :meth:`ShapeSharp.graduated`) when the samples' best
+       hypothesis keeps fewer than ``decisive_support`` keypoints.
+    2. Each hypothesis and its reflection twin (:func:`reflection_twins`: the flip that weak
+       perspective cannot see in a nearly planar inlier set) is refined robustly: the pose on
+       the keypoints within the noise bound, then pose and shape (:func:`refine`, prior
+       toward the mean), re-scoring every visible keypoint after each fit until
+       the inlier set is a fixed point (re-admission). The lowest truncated cost eq. (27) of the
+       perspective residuals over all visible keypoints, plus the prior, wins. The prior is
+       a Gaussian c ~ N(1/K, sigma_c^2 I) with the spread of a coefficient drawn uniformly on
+       the simplex (the exemplars' convex combinations), sigma_c^2 = (K - 1) / (K^2 (K + 1)),
+       against pixel noise of variance sigma^2: weight shape_prior sigma^2 / sigma_c^2, sigma = noise_bound / 3 while hypotheses
+       are compared and then the winner's own residual level (re-estimated PRIOR_ROUNDS
+       times), so that an exact fit keeps its exact shape (and its certificate).
+    3. Certificate: eq. (11) on the winner's inliers with the keypoints corrected to weak
+       perspective by the winner's depths (:func:`weak_perspective_keypoints`), solved by
+       Shape* from the winner; ``certified`` only when Shape*'s valid lower bound is within
+       gap_tolerance of the value the published estimate has in that problem. Skipped (not
+       certified, reason given) when Shape* would not search: a nearly collinear basis with
+       certify_evaluations 0 and no SDP fallback.
+    4. Suspicion (``suspect``): fewer inliers than ``trusted_support``, or a distinct answer
+       (rotation more than DISTINCT_ROTATION_DEG away) whose cost is within
+       ``ambiguity_margin`` noise bounds squared of the winner's.
+    """
+
+    name = 'shape_sharp'
+
+    def __init__(self, basis, noise_bound: float, intrinsics: Intrinsics | None = None, alpha: float = 0.0,
+                 shape_prior: float = 1.0, consensus_samples: int = 500, decisive_support: int = 0,
+                 trusted_support: int = 0, ambiguity_margin: float = 1.0, seed: int = 0, **shape_sharp_options):
+        from .gnc import ShapeSharp   # gnc does not import this module: no circle
+        self.basis = validate_basis(basis)
+        if not (np.isfinite(noise_bound) and noise_bound > 0):
+            raise ProblemError('noise_bound', f'must be a positive number of pixels, got {noise_bound}')
+        if not (np.isfinite(shape_prior) and shape_prior >= 0):
+            raise ProblemError('shape_prior', f'must be >= 0 (1: the uniform-simplex prior, 0: none), got {shape_prior}')
+        if int(consensus_samples) < 1:
+            raise ProblemError('consensus_samples', f'must be >= 1, got {consensus_samples}')
+        if not (np.isfinite(ambiguity_margin) and ambiguity_margin >= 0):
+            raise ProblemError('ambiguity_margin', f'must be >= 0, got {ambiguity_margin}')
+        self.noise_bound = float(noise_bound)
+        self.intrinsics = intrinsics
+        self.image = ImageModel(intrinsics) if intrinsics is not None else ImageModel.weak_perspective()
+        self.shape_prior = float(shape_prior)
+        self.consensus_samples = int(consensus_samples)
+        self.seed = int(seed)
+        self.ambiguity_margin = float(ambiguity_margin)
+        num_shapes = self.basis.shape[0]
+        self.mean_coefficients = np.full(num_shapes, 1.0 / num_shapes)
+        self.mean_shape = metric_shape(self.basis, self.mean_coefficients)
+        self.coefficient_variance = (num_shapes - 1) / (num_shapes ** 2 * (num_shapes + 1.0)) if num_shapes > 1 else 1.0
+        self.decisive_support = int(decisive_support) or TRUSTED_SUPPORT
+        self.trusted_support = int(trusted_support) or TRUSTED_SUPPORT
+        sy = intrinsics.fy / intrinsics.fx if intrinsics is not None else 1.0
+        self.gnc = ShapeSharp(self.basis, noise_bound, alpha=alpha, sx=1.0, sy=sy, **shape_sharp_options)
+        self.certifier = self.gnc.certifier
+        self.alpha, self.sx, self.sy = self.gnc.alpha, 1.0, sy
+
+    # ------------------------------------------------------------------ pieces
+    def prior_weight(self, noise_px: float) -> float:
+        """shape_prior sigma^2 / sigma_c^2 (pixels^2 per unit coefficient^2; 0 without a prior)."""
+        return self.shape_prior * noise_px ** 2 / self.coefficient_variance
+
+    def _robust_fit(self, source: str, rotation, position, coefficients, keypoints, visible,
+                    camera: ImageModel, fit_shape: bool, noise_px: float | None = None) -> RobustFit:
+        """Refine on the keypoints within the noise bound, re-score all visible keypoints, repeat
+        to a fixed point of the inlier set (at most READMISSION_ROUNDS fits). The prior assumes
+        pixel noise ``noise_px`` (default noise_bound / 3)."""
+        prior_weight = self.prior_weight(self.noise_bound / 3.0 if noise_px is None else noise_px)
+        bound_sq = self.noise_bound ** 2
+        residuals = perspective_residuals(rotation, position, metric_shape(self.basis, coefficients),
+                                          keypoints, camera)
+        fit = PerspectiveFit(np.asarray(rotation, float), np.asarray(position, float),
+                             np.asarray(coefficients, float), residuals, float('inf'))
+        inliers = visible & (fit.residual_norms_sq() < bound_sq)
+        for _ in range(READMISSION_ROUNDS):
+            if np.count_nonzero(inliers) < MIN_FIT_POINTS:
+                break
+            fit = refine(fit.rotation, fit.position, fit.coefficients, keypoints, inliers.astype(float),
+                         self.basis, camera, prior_weight=prior_weight, fit_shape=fit_shape)
+            rescored = visible & (fit.residual_norms_sq() < bound_sq)
+            if np.array_equal(rescored, inliers):
+                break
+            inliers = rescored
+        residuals_sq = fit.residual_norms_sq()
+        inliers = visible & (residuals_sq < bound_sq)
+        prior = prior_weight * float(np.sum((fit.coefficients - self.mean_coefficients) ** 2)) if fit_shape else 0.0
+        return RobustFit(source, fit, inliers, truncated_cost(residuals_sq, visible, bound_sq) + prior)
+
+    def _with_twins(self, fit: RobustFit, keypoints, visible, camera: ImageModel) -> list:
+        """The pose-refined hypothesis and its reflection twins about the inliers' plane (the
+        twin keeps the camera position of the inliers' centroid; under weak perspective its
+        image position and the scale)."""
+        fits = [fit]
+        if np.count_nonzero(fit.inliers) >= 3:
+            model_points = metric_shape(self.basis, fit.fit.coefficients)[fit.inliers]
+            centroid = model_points.mean(axis=0)
+            for twin in reflection_twins(fit.fit.rotation, model_points):
+                position = fit.fit.position + (fit.fit.rotation - twin) @ centroid
+                if camera.weak:
+                    position[2] = fit.fit.position[2]
+                fits.append(self._robust_fit(fit.source + ' (reflected)', twin, position, fit.fit.coefficients,
+                                             keypoints, visible, camera, fit_shape=False))
+        return fits
+
+    def _consensus(self, keypoints, visible, camera: ImageModel) -> Hypothesis | None:
+        """The minimal-sample hypothesis on the mean shape."""
+        index = np.flatnonzero(visible)
+        if not camera.weak:
+            found = consensus_pose(self.mean_shape[index], keypoints[index], camera.intrinsics, self.noise_bound,
+                                   self.consensus_samples, self.seed)
+            return None if found is None else Hypothesis('consensus', found[0], found[1], self.mean_coefficients)
+        found = consensus_weak_perspective(self.mean_shape[index], keypoints[index], self.noise_bound,
+                                           self.consensus_samples, self.seed)
+        if found is None:
+            return None
+        rotation, scale, translation = found
+        return Hypothesis('consensus', rotation, _weak_position(translation, scale), self.mean_coefficients)
+
+    def _graduated(self, problem: ShapeProblem, camera: ImageModel) -> Hypothesis | None:
+        """Shape#'s GNC as a hypothesis: its rotation and shape, placed by weak perspective."""
+        weights, state, _ = self.gnc.graduated(problem)
+        if state is None:
+            return None
+        rotation, coefficients = state
+        scale = float(np.sum(coefficients))
+        if not scale > 0:
+            return None
+        kept = (weights > self.gnc.inlier_threshold) & (problem.weights > 0)
+        if np.count_nonzero(kept) < 3:
+            kept = problem.weights > 0
+        if camera.weak:   # eq. (15) over the kept keypoints
+            image = problem.shape(coefficients) @ (problem.projection @ rotation).T
+            position = _weak_position(np.mean(problem.keypoints[kept] - image[kept], axis=0), scale)
+        else:
+            shape = metric_shape(self.basis, coefficients / scale)
+            position = weak_perspective_position(rotation, shape[kept], problem.keypoints[kept], scale,
+                                                 camera.intrinsics)
+        return Hypothesis('GNC', rotation, position, coefficients / scale)
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, keypoints, weights=None) -> CameraEstimate:
+        problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
+        return self.solve_problem(problem)
+
+    def solve_problem(self, problem: ShapeProblem) -> CameraEstimate:
+        start = time.perf_counter()
+        keypoints, visible = problem.keypoints, problem.weights > 0
+        camera = self.image
+        consensus = self._consensus(keypoints, visible, camera)
+        candidates = []
+
+        def explore(hypothesis: Hypothesis):
+            posed = self._robust_fit(hypothesis.source, hypothesis.rotation, hypothesis.position,
+                                     hypothesis.coefficients, keypoints, visible, camera, fit_shape=False)
+            for fit in self._with_twins(posed, keypoints, visible, camera):
+                candidates.append(self._robust_fit(fit.source, fit.fit.rotation, fit.fit.position,
+                                                   fit.fit.coefficients, keypoints, visible, camera, fit_shape=True))
+
+        if consensus is not None:
+            explore(consensus)
+        if not candidates or np.count_nonzero(min(candidates, key=lambda c: c.cost).inliers) < self.decisive_support:
+            graduated = self._graduated(problem, camera)
+            if graduated is not None:
+                explore(graduated)
+        if not candidates:
+            raise ProblemError('keypoints', 'no pose hypothesis fits the keypoints (no consensus, GNC failed)')
+        best = min(candidates, key=lambda c: c.cost)
+        suspect = self._suspicion(best, candidates)
+        for _ in range(PRIOR_ROUNDS if self.shape_prior > 0 else 0):
+            best = self._robust_fit(best.source, best.fit.rotation, best.fit.position, best.fit.coefficients,
+                                    keypoints, visible, camera, fit_shape=True,
+                                    noise_px=self._noise_level(best))
+        return self._estimate(problem, best, camera, suspect, start)
+
+    def _noise_level(self, fit: RobustFit) -> float:
+        """The pixel noise sigma the fit's inlier residuals imply: 2 n equations less the 6 pose
+        and K - 1 shape unknowns; with no redundancy left, the prior's sigma noise_bound / 3."""
+        redundancy = 2 * int(np.count_nonzero(fit.inliers)) - 5 - self.basis.shape[0]
+        if redundancy <= 0:
+            return self.noise_bound / 3.0
+        return float(np.sqrt(np.sum(fit.fit.residual_norms_sq()[fit.inliers]) / redundancy))
+
+    def _suspicion(self, best: RobustFit, candidates) -> str:
+        support = int(np.count_nonzero(best.inliers))
+        if support < self.trusted_support:
+            return f'{support} inliers, {self.trusted_support} needed to trust the estimate'
+        rivals = [c.cost for c in candidates
+                  if rotation_angle_deg(c.fit.rotation, best.fit.rotation) > DISTINCT_ROTATION_DEG]
+        if rivals and min(rivals) - best.cost < self.ambiguity_margin * self.noise_bound ** 2:
+            return (f'ambiguous: a pose {DISTINCT_ROTATION_DEG:g} deg or more away fits nearly as well '
+                    f'(cost {min(rivals):.4g} against {best.cost:.4g} px^2)')
+        return ''
+
+    def _estimate(self, problem: ShapeProblem, best: RobustFit, camera: ImageModel, suspect: str,
+                  start: float) -> CameraEstimate:
+        fit, inliers = best.fit, best.inliers
+        shape = metric_shape(self.basis, fit.coefficients)
+        corrected, reference_depth = weak_perspective_keypoints(fit.rotation, fit.position, shape,
+                                                                problem.keypoints, camera, inliers)
+        intrinsics = camera.intrinsics
+        scale = intrinsics.fx / reference_depth
+        translation = np.array([intrinsics.fx * fit.position[0] / reference_depth + intrinsics.cx,
+                                intrinsics.fy * fit.position[1] / reference_depth + intrinsics.cy])
+        coefficients = scale * fit.coefficients
+        weak_problem = ShapeProblem(corrected, self.basis, np.where(inliers, problem.weights, 0.0),
+                                    problem.alpha, self.sx, self.sy)
+        objective = weak_problem.objective(fit.rotation, translation, coefficients)
+        certificate = self._certificate(weak_problem, fit.rotation, coefficients, objective)
+        rms = float(np.sqrt(np.mean(fit.residual_norms_sq()[inliers]))) if np.any(inliers) else float('inf')
+        elapsed = time.perf_counter() - start
+        weak = Estimate(rotation=fit.rotation, translation=translation, coefficients=coefficients,
+                        objective=objective, certificate=certificate, solver=self.name, solve_time_s=elapsed,
+                        inliers=inliers, weights=inliers.astype(float), inner_solver=best.source)
+        return CameraEstimate(fit.rotation, fit.position, fit.coefficients, float(scale), weak, best.source,
+                              suspect, rms, fit.position, self.intrinsics is not None)
+
+    def _certificate(self, weak_problem: ShapeProblem, rotation, coefficients, objective: float) -> Certificate:
+        certifier = self.certifier
+        if certifier.collinear_basis and certifier.certify_evaluations == 0 and not certifier.sdp_fallback:
+            return Certificate.none('not searched: certify_evaluations is 0 for this nearly collinear basis '
+                                    'and there is no SDP fallback')
+        try:
+            solved = certifier.solve_problem(weak_problem, initial_guess=(rotation, coefficients))
+        except ProblemError as error:
+            return Certificate.none(f'not certified: {error}')
+        bound = solved.certificate
+        zero = np.zeros_like(coefficients)
+        reference = weak_problem.objective(rotation, weak_problem.optimal_translation(rotation, zero), zero)
+        gap = relative_gap(objective, bound.lower_bound, reference)
+        certified = bool(gap <= certifier.gap_tolerance and not bound.coefficient_bound_active)
+        reason = ('certified: eq. (11) on the inliers corrected to weak perspective' if certified else
+                  f'not certified: gap {gap:.3g} to the valid bound of eq. (11) on the corrected inliers')
+        return replace(bound, certified=certified, relative_gap=gap, reason=reason)
