@@ -37,8 +37,12 @@ class BagError(ValueError):
 
 @lru_cache(maxsize=1)
 def typestore():
-    """rosbags' message definitions of ROS 2 Jazzy (for definitions, hashes and CDR)."""
-    return get_typestore(Stores.ROS2_JAZZY)
+    """rosbags' message definitions of ROS 2 Jazzy (for definitions, hashes and CDR), and the
+    node's typed output (shape_estimator_msgs, registered from its .msg files when found)."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    from msg_adapters.typed import register_rosbags_types   # needs only the .msg text, no rclpy
+    register_rosbags_types(store)
+    return store
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,11 @@
     shape-eval BAG --offline [--solver NAME] [--noise-bound PX] [--report-dir DIR]
 
 Live: the bags (merged) hold the inputs, the ground truth (from ``shape-bag synth``, replayed)
-and the node's outputs ``NODE/poses``, ``NODE/coefficients``, ``NODE/certificates`` and
-``/diagnostics``, as ``shape-bag record`` writes them. Offline: the estimator runs in this
-process on the bag's inputs through shape_estimator.pipeline (the node's code, no DDS),
-with the intrinsics of the bag's camera_info.
+and the node's outputs, as ``shape-bag record`` writes them: ``NODE/estimates`` (the typed
+shape_estimator_msgs/ShapeEstimateArray, preferred when present) or ``NODE/poses``,
+``NODE/coefficients`` and ``NODE/certificates``; and ``/diagnostics``. Offline: the
+estimator runs in this process on the bag's inputs through shape_estimator.pipeline (the
+node's code, no DDS), with the intrinsics of the bag's camera_info.
 
 Matching by stamp (see shape_estimator.evaluation):
 - header-stamped inputs (PointCloud2, PolygonStamped): the node copies the input stamp into
@@ -46,6 +47,7 @@ INPUT_TYPE_OF = {'sensor_msgs/msg/PointCloud2': 'point_cloud2',
 HEADERLESS_INPUTS = ('float32_multi_array',)
 TOLERANCE_FRACTION_OF_PERIOD = 0.4
 DIAGNOSTIC_ERROR = 2
+TYPED_TOPIC = 'estimates'          # NODE/estimates: shape_estimator_msgs/ShapeEstimateArray, preferred
 
 
 def _deserialize(message):
@@ -173,7 +175,11 @@ def _estimated_detection(pose, coefficients_row, status) -> EstimatedDetection:
 
 
 def live_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]:
-    """EstimatedFrames from the node's recorded outputs, and what /diagnostics said."""
+    """EstimatedFrames from the node's recorded outputs, and what /diagnostics said: from its
+    typed output NODE/estimates when the bags have it, else from poses, coefficients and
+    certificates."""
+    if contents.output_topic(TYPED_TOPIC) in contents.topics:
+        return typed_estimates(contents, headerless)
     poses_topic, coefficients_topic, certificates_topic = (contents.output_topic(n) for n in
                                                            ('poses', 'coefficients', 'certificates'))
     present = [t for t in (poses_topic, coefficients_topic, certificates_topic) if t in contents.topics]
@@ -211,6 +217,40 @@ def live_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]
         sent = stamp if headerless else input_received.get(stamp)
         latency = (received - sent) / 1e6 if sent is not None else float('nan')
         frames.append(EstimatedFrame(stamp, tuple(detections), latency))
+    return frames, {'health': health, 'inputs_seen': len(inputs) if contents.input_topic in contents.topics else None}
+
+
+def typed_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]:
+    """EstimatedFrames from NODE/estimates (shape_estimator_msgs/ShapeEstimateArray, read with
+    rosbags from the .msg definitions: the generated Python package is not needed)."""
+    from msg_adapters.typed import FRAME_MSGTYPE, estimated_frame_from_message
+
+    from ..bag import deserialize
+    topic = contents.output_topic(TYPED_TOPIC)
+    if contents.topics[topic] != FRAME_MSGTYPE:
+        raise BagError(f'{topic}: type {contents.topics[topic]}, expected {FRAME_MSGTYPE}')
+    estimates, inputs, health = [], [], {}
+    for message in contents.messages([topic, contents.input_topic, '/diagnostics']):
+        if message.topic == topic:
+            try:
+                estimates.append((message.timestamp_ns, deserialize(message)))
+            except Exception as error:   # rosbags raises several types on a definition mismatch
+                raise BagError(f'{topic}: message at {message.timestamp_ns} does not match the '
+                               f'{FRAME_MSGTYPE} definition ({type(error).__name__}: {error})') from None
+        elif message.topic == contents.input_topic:
+            inputs.append(message.timestamp_ns if headerless else
+                          (_stamp_ns(_deserialize(message).header), message.timestamp_ns))
+        elif message.topic == '/diagnostics':
+            for status in _deserialize(message).status:
+                if status.name == f'{contents.node}: health':
+                    health = {kv.key: kv.value for kv in status.values}
+    input_received = {} if headerless else {stamp: received for stamp, received in inputs}
+    frames = []
+    for received, array in estimates:
+        stamp = _stamp_ns(array.header)
+        sent = stamp if headerless else input_received.get(stamp)
+        latency = (received - sent) / 1e6 if sent is not None else float('nan')
+        frames.append(estimated_frame_from_message(array, latency))
     return frames, {'health': health, 'inputs_seen': len(inputs) if contents.input_topic in contents.topics else None}
 
 
