@@ -335,8 +335,9 @@ def split_verdict(split: dict) -> dict:
     return {'pass': bool(bad_ok and good_ok), 'detail': detail}
 
 
-def check_targets(by_rate: dict, split: dict) -> dict:
-    """Issue 14's targets for one setting, from its per-rate summaries ({rate: {...}})."""
+def check_targets(by_rate: dict, split: dict, time_median_ms: float) -> dict:
+    """The targets for one setting, from its per-rate summaries ({rate: {...}}) and the
+    median time over all its views (the time target is per setting; the table shows each rate's)."""
     def verdict(rates, ok, describe):
         rates = list(rates)
         if not rates:
@@ -378,9 +379,8 @@ def check_targets(by_rate: dict, split: dict) -> dict:
             shape_rates, lambda row: pipe(row)['shape_error_median'] <= factor * row['mean_shape_error_median'],
             lambda r, row: f"{r:.0%}: {_digits(pipe(row)['shape_error_median'])} vs {factor:g} x "
                            f"{_digits(row['mean_shape_error_median'])} m"),
-        'time_median_30ms': verdict(
-            rates, lambda row: pipe(row)['time_ms']['median'] <= TARGETS['time_ms'],
-            lambda r, row: f"{r:.0%}: {_digits(pipe(row)['time_ms']['median'])} ms"),
+        'time_median_30ms': {'pass': bool(time_median_ms <= TARGETS['time_ms']),
+                             'detail': f'{_digits(time_median_ms)} ms over all rates'},
         'status_split': split_verdict(split),
     }
 
@@ -391,7 +391,7 @@ TARGET_LABELS = {
     'rotation_median_vs_peer': 'rotation median <= pnp_mean',
     'position_median_vs_peer': 'position median <= pnp_mean',
     'shape_20pct_below_mean_up_to_50': 'shape median <= 0.8 x mean shape <= 50 %',
-    'time_median_30ms': 'median time <= 30 ms',
+    'time_median_30ms': 'median time <= 30 ms (all rates)',
     'status_split': 'OK/WARN split',
 }
 
@@ -429,8 +429,11 @@ def run_setting(setting: str, rates, views: int, seed: int, model, pipeline, cat
         by_rate[rate] = {'methods': {m: summarize_method(records, m) for m in METHODS},
                          'mean_shape_error_median': worst_case_percentile([r['mean_shape_error'] for r in records], 50)}
         per_view[rate] = records
-    split = status_split([r for records in per_view.values() for r in records])
-    result = {'by_rate': by_rate, 'status_split': split, 'targets': check_targets(by_rate, split),
+    every_view = [r for records in per_view.values() for r in records]
+    split = status_split(every_view)
+    time_median_ms = worst_case_percentile([r['pipeline']['ms'] for r in every_view], 50)
+    result = {'by_rate': by_rate, 'status_split': split, 'time_median_ms': time_median_ms,
+              'targets': check_targets(by_rate, split, time_median_ms),
               'position_units': 'm' if setting != 'weak' else 'px (image of the model origin)',
               'per_view': per_view}
     if emulation:

@@ -29,6 +29,7 @@ shipped models).
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, replace
 
@@ -105,6 +106,7 @@ def truncated_cost(residuals_sq: np.ndarray, mask: np.ndarray, bound_sq: float) 
     return float(np.sum(np.minimum(residuals_sq[mask], bound_sq)))
 
 
+@functools.lru_cache(maxsize=64)
 def _simplex_directions(count: int) -> np.ndarray:
     """An orthonormal basis (count x count-1) of {x : sum x = 0}: steps that keep sum c fixed."""
     if count <= 1:
@@ -288,23 +290,25 @@ def weak_perspective_keypoints(rotation, position, shape, keypoints, image: Imag
 
 
 def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples: int = 500, seed: int = 0,
-                               confidence: float = 0.999, batches: int = 6):
+                               confidence: float = 0.999, batches: int = 6, count: int = 1,
+                               distinct_deg: float = 30.0) -> list:
     """Minimal-sample hypotheses under weak perspective (eq. (10)): the affine camera [A | t] of
     4 model points in general position from their 4 keypoints, projected to the nearest scaled
     rotation s [r_1; r_2] (r_1, r_2 orthonormal: the two rows of U V^T of A = U Sigma V^T, s the
     mean singular value). Draws batches of ``samples`` until the usual RANSAC stopping rule
     (an all-inlier sample drawn with ``confidence``, given the best support so far) or
-    ``batches`` batches. Returns (rotation, scale, translation (2,)) of the hypothesis with the
-    most keypoints within bound_px (ties: the lower truncated cost), or None."""
+    ``batches`` batches. Returns up to ``count`` hypotheses (rotation, scale, translation (2,)),
+    best first: most keypoints within bound_px, ties broken by the truncated cost, each
+    rotated more than ``distinct_deg`` from the ones before it."""
     points = np.asarray(model_points, dtype=float)
     pixels = np.asarray(keypoints, dtype=float)
     n = len(points)
     if n < 4:
-        return None
+        return []
     rng = np.random.default_rng(seed)
     bound_sq = bound_px ** 2
     size = np.max(np.abs(points - points.mean(axis=0)))
-    best, best_key, drawn = None, None, 0
+    pool, drawn = [], 0                 # (-support, cost, rotation rows, scale, translation)
     for _ in range(batches):
         picks = np.argsort(rng.random((samples, n)), axis=1)[:, :4]               # 4 distinct points each
         drawn += samples
@@ -321,18 +325,22 @@ def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples
             residuals_sq = np.sum((image - pixels) ** 2, axis=2)
             support = np.count_nonzero(residuals_sq < bound_sq, axis=1)
             cost = np.sum(np.minimum(residuals_sq, bound_sq), axis=1)
-            index = int(np.lexsort((cost, -support))[0])
-            key = (-int(support[index]), float(cost[index]))
-            if best_key is None or key < best_key:
-                r1, r2 = rows[index]
-                best = (np.vstack([r1, r2, np.cross(r1, r2)]), float(scale[index]), translation[index])
-                best_key = key
-        if best_key is not None:
-            all_inliers = (-best_key[0] / n) ** 4
+            for index in np.lexsort((cost, -support))[:8 * count]:
+                pool.append((-int(support[index]), float(cost[index]), rows[index], float(scale[index]),
+                             translation[index]))
+        if pool:
+            all_inliers = (-min(pool, key=lambda entry: entry[:2])[0] / n) ** 4
             if all_inliers >= 1.0 or (all_inliers > 0.0 and
                                       drawn >= np.log(1.0 - confidence) / np.log(1.0 - all_inliers)):
                 break
-    return best
+    chosen = []
+    for _, _, (r1, r2), scale, translation in sorted(pool, key=lambda entry: entry[:2]):
+        rotation = np.vstack([r1, r2, np.cross(r1, r2)])
+        if all(rotation_angle_deg(rotation, other[0]) > distinct_deg for other in chosen):
+            chosen.append((rotation, scale, translation))
+            if len(chosen) == count:
+                break
+    return chosen
 
 
 # ---------------------------------------------------------------------------- the solver
@@ -340,6 +348,10 @@ def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples
 READMISSION_ROUNDS = 6
 # Fewest keypoints a robust fit is run on (the prior keeps the shape determined).
 MIN_FIT_POINTS = 4
+# Inliers of the best hypothesis below which more minimal-sample hypotheses are drawn (and
+# rivals for the ambiguity check). Measured on the car at 70 % outliers inside the bounding
+# box (50 views): with 6, half the wrong consensus poses kept 6-7 inliers and went unflagged.
+DECISIVE_SUPPORT = 8
 # Inliers that determine the 6 pose unknowns twice over: fewer, and the consensus is not
 # decisive (GNC adds its hypothesis) and the estimate is published as suspect. Measured on the
 # car (perspective, 30 views per rate): 6 flags every failure up to 70 % outliers and 3-27 % of
@@ -438,7 +450,8 @@ class CameraShapeSharp:
     name = 'shape_sharp'
 
     def __init__(self, basis, noise_bound: float, intrinsics: Intrinsics | None = None, alpha: float = 0.0,
-                 shape_prior: float = 1.0, consensus_samples: int = 500, decisive_support: int = 0,
+                 shape_prior: float = 1.0, consensus_samples: int = 2000, consensus_hypotheses: int = 3,
+                 decisive_support: int = 0,
                  trusted_support: int = 0, ambiguity_margin: float = 1.0, seed: int = 0, **shape_sharp_options):
         from .gnc import ShapeSharp   # gnc does not import this module: no circle
         self.basis = validate_basis(basis)
@@ -448,6 +461,8 @@ class CameraShapeSharp:
             raise ProblemError('shape_prior', f'must be >= 0 (1: the uniform-simplex prior, 0: none), got {shape_prior}')
         if int(consensus_samples) < 1:
             raise ProblemError('consensus_samples', f'must be >= 1, got {consensus_samples}')
+        if int(consensus_hypotheses) < 1:
+            raise ProblemError('consensus_hypotheses', f'must be >= 1, got {consensus_hypotheses}')
         if not (np.isfinite(ambiguity_margin) and ambiguity_margin >= 0):
             raise ProblemError('ambiguity_margin', f'must be >= 0, got {ambiguity_margin}')
         self.noise_bound = float(noise_bound)
@@ -455,13 +470,14 @@ class CameraShapeSharp:
         self.image = ImageModel(intrinsics) if intrinsics is not None else ImageModel.weak_perspective()
         self.shape_prior = float(shape_prior)
         self.consensus_samples = int(consensus_samples)
+        self.consensus_hypotheses = int(consensus_hypotheses)
         self.seed = int(seed)
         self.ambiguity_margin = float(ambiguity_margin)
         num_shapes = self.basis.shape[0]
         self.mean_coefficients = np.full(num_shapes, 1.0 / num_shapes)
         self.mean_shape = metric_shape(self.basis, self.mean_coefficients)
         self.coefficient_variance = (num_shapes - 1) / (num_shapes ** 2 * (num_shapes + 1.0)) if num_shapes > 1 else 1.0
-        self.decisive_support = int(decisive_support) or TRUSTED_SUPPORT
+        self.decisive_support = int(decisive_support) or DECISIVE_SUPPORT
         self.trusted_support = int(trusted_support) or TRUSTED_SUPPORT
         sy = intrinsics.fy / intrinsics.fx if intrinsics is not None else 1.0
         self.gnc = ShapeSharp(self.basis, noise_bound, alpha=alpha, sx=1.0, sy=sy, **shape_sharp_options)
@@ -515,19 +531,31 @@ class CameraShapeSharp:
                                              keypoints, visible, camera, fit_shape=False))
         return fits
 
-    def _consensus(self, keypoints, visible, camera: ImageModel) -> Hypothesis | None:
-        """The minimal-sample hypothesis on the mean shape."""
+    def _perspective_consensus(self, keypoints, visible, camera: ImageModel) -> list:
+        """The best P3P consensus on the mean shape (pinhole cameras only)."""
+        if camera.weak:
+            return []
         index = np.flatnonzero(visible)
-        if not camera.weak:
-            found = consensus_pose(self.mean_shape[index], keypoints[index], camera.intrinsics, self.noise_bound,
-                                   self.consensus_samples, self.seed)
-            return None if found is None else Hypothesis('consensus', found[0], found[1], self.mean_coefficients)
-        found = consensus_weak_perspective(self.mean_shape[index], keypoints[index], self.noise_bound,
-                                           self.consensus_samples, self.seed)
-        if found is None:
-            return None
-        rotation, scale, translation = found
-        return Hypothesis('consensus', rotation, _weak_position(translation, scale), self.mean_coefficients)
+        found = consensus_pose(self.mean_shape[index], keypoints[index], camera.intrinsics, self.noise_bound,
+                               self.consensus_samples, self.seed)
+        return [] if found is None else [Hypothesis('P3P consensus', found[0], found[1], self.mean_coefficients)]
+
+    def _affine_consensus(self, keypoints, visible, camera: ImageModel) -> list:
+        """The ``consensus_hypotheses`` best distinct 4-point weak-perspective hypotheses on the
+        mean shape (for a pinhole camera near enough to its image of an object far compared with
+        its size to start the perspective fit)."""
+        index = np.flatnonzero(visible)
+        hypotheses = []
+        intrinsics = camera.intrinsics
+        for rotation, scale, translation in consensus_weak_perspective(
+                self.mean_shape[index], keypoints[index], self.noise_bound, self.consensus_samples, self.seed,
+                count=self.consensus_hypotheses, distinct_deg=DISTINCT_ROTATION_DEG):
+            depth = intrinsics.fx / scale if not camera.weak else 1.0 / scale
+            position = (_weak_position(translation, scale) if camera.weak else
+                        np.array([(translation[0] - intrinsics.cx) * depth / intrinsics.fx,
+                                  (translation[1] - intrinsics.cy) * depth / intrinsics.fy, depth]))
+            hypotheses.append(Hypothesis('affine consensus', rotation, position, self.mean_coefficients))
+        return hypotheses
 
     def _graduated(self, problem: ShapeProblem, camera: ImageModel) -> Hypothesis | None:
         """Shape#'s GNC as a hypothesis: its rotation and shape, placed by weak perspective."""
@@ -559,7 +587,6 @@ class CameraShapeSharp:
         start = time.perf_counter()
         keypoints, visible = problem.keypoints, problem.weights > 0
         camera = self.image
-        consensus = self._consensus(keypoints, visible, camera)
         candidates = []
 
         def explore(hypothesis: Hypothesis):
@@ -569,9 +596,16 @@ class CameraShapeSharp:
                 candidates.append(self._robust_fit(fit.source, fit.fit.rotation, fit.fit.position,
                                                    fit.fit.coefficients, keypoints, visible, camera, fit_shape=True))
 
-        if consensus is not None:
-            explore(consensus)
-        if not candidates or np.count_nonzero(min(candidates, key=lambda c: c.cost).inliers) < self.decisive_support:
+        def supported(count: int) -> bool:
+            return bool(candidates) and np.count_nonzero(min(candidates, key=lambda c: c.cost).inliers) >= count
+
+        # Cheapest first: more minimal-sample hypotheses while the best is not decisive, GNC
+        # (slow) only while none can be trusted.
+        for source in (self._perspective_consensus, self._affine_consensus):
+            if not supported(self.decisive_support):
+                for hypothesis in source(keypoints, visible, camera):
+                    explore(hypothesis)
+        if not supported(self.trusted_support):
             graduated = self._graduated(problem, camera)
             if graduated is not None:
                 explore(graduated)

@@ -195,7 +195,7 @@ def test_minimal_sample_hypotheses_find_the_pose_among_outliers():
     found = consensus_pose(truth.shape, scene.keypoints, INTRINSICS, 5.0, 500)
     assert found is not None and rotation_angle_deg(found[0], truth.rotation) < 1e-3
     weak = car_view(11, depth=15.0, noise_px=0.0, outlier_rate=0.5, missing_rate=0.0, camera='weak')
-    rotation, scale, translation = consensus_weak_perspective(weak.truth.shape, weak.keypoints, 5.0)
+    ((rotation, scale, translation),) = consensus_weak_perspective(weak.truth.shape, weak.keypoints, 5.0)
     assert rotation_angle_deg(rotation, weak.truth.rotation) < 1e-6
     assert scale == pytest.approx(weak.truth.scale) and np.allclose(translation, weak.truth.translation)
 
