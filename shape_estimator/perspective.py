@@ -422,9 +422,13 @@ class CameraShapeSharp:
     intrinsics it works on the pinhole image; without, on weak perspective (eq. (10)).
 
     1. Hypotheses: minimal samples on the category's mean shape (P3P, solvePnPRansac with
-       SOLVEPNP_AP3P; without intrinsics 4-point affine cameras), and Shape#'s GNC
-       (Algorithm 1 on eq. (11), :meth:`ShapeSharp.graduated`) when the samples' best
-       hypothesis keeps fewer than ``decisive_support`` keypoints.
+       SOLVEPNP_AP3P; 4-point affine cameras, the only ones without intrinsics) and Shape#'s
+       GNC (Algorithm 1 on eq. (11), :meth:`ShapeSharp.graduated`). Cheapest first: the
+       4-point hypotheses only while the best keeps fewer than ``decisive_support`` inliers,
+       GNC only while it keeps fewer than ``trusted_support``. ``consensus_samples`` bounds
+       the P3P draws (solvePnPRansac stops earlier once confident; measured on the car at
+       70 % outliers in the bounding box, 50 views: 500, 1000 and 2000 draws fail on 16, 10
+       and 8 % of the views; without GNC 6 % more of the views fail at 70 %).
     2. Each hypothesis and its reflection twin (:func:`reflection_twins`: the flip that weak
        perspective cannot see in a nearly planar inlier set) is refined robustly: the pose on
        the keypoints within the noise bound, then pose and shape (:func:`refine`, prior
