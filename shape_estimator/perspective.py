@@ -428,7 +428,7 @@ class CameraShapeSharp:
        GNC only while it keeps fewer than ``trusted_support``. ``consensus_samples`` bounds
        the P3P draws (solvePnPRansac stops earlier once confident; measured on the car at
        70 % outliers in the bounding box, 50 views: 500, 1000 and 2000 draws fail on 16, 10
-       and 8 % of the views; without GNC 6 % more of the views fail at 70 %).
+       and 8 % of the views; without GNC 2-8 % more of the views fail at 70 %).
     2. Each hypothesis and its reflection twin (:func:`reflection_twins`: the flip that weak
        perspective cannot see in a nearly planar inlier set) is refined robustly: the pose on
        the keypoints within the noise bound, then pose and shape (:func:`refine`, prior
