@@ -135,7 +135,6 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
     sqrt_w = np.sqrt(weights[used])
     z = keypoints[used]
     B = basis[:, used, :]                                      # (K, n, 3)
-    fx, fy = image.intrinsics.fx, image.intrinsics.fy
     prior_weight = float(prior_weight) if fit_shape else 0.0
 
     def evaluate(R, p, c):
@@ -147,29 +146,7 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
     r, value = evaluate(R, p, c)
     damping = 1e-3
     for _ in range(iterations):
-        S = np.tensordot(c, B, axes=1)
-        RS = S @ R.T
-        X = RS + p
-        inv_z = 1.0 / image.depths(X, p)
-        # d pi / d X, (n, 2, 3), and the derivative through the depth
-        dpi = np.zeros((len(used), 2, 3))
-        dpi[:, 0, 0] = fx * inv_z
-        dpi[:, 1, 1] = fy * inv_z
-        through_depth = np.column_stack([-fx * X[:, 0], -fy * X[:, 1]]) * (inv_z ** 2)[:, None]
-        dpi_dp = dpi.copy()
-        dpi_dp[:, :, 2] = through_depth          # the depth is Z_i = X_z (pinhole) or p_z (weak)
-        if not image.weak:
-            dpi = dpi_dp
-        # d X / d omega = -[R S_i]_x (R <- exp([omega]_x) R), d X / d p = I, d X / d c_k = R B_ki
-        skew = np.zeros((len(used), 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2] = RS[:, 2], -RS[:, 1]
-        skew[:, 1, 0], skew[:, 1, 2] = -RS[:, 2], RS[:, 0]
-        skew[:, 2, 0], skew[:, 2, 1] = RS[:, 1], -RS[:, 0]
-        blocks = [np.einsum('nij,njk->nik', dpi, skew), dpi_dp]
-        if fit_shape:
-            RB = np.einsum('ij,knj->nik', R, B)                 # (n, 3, K)
-            blocks.append(np.einsum('nij,njk->nik', dpi, RB))
-        jac = (np.concatenate(blocks, axis=2) * sqrt_w[:, None, None]).reshape(2 * len(used), -1)
+        jac = image_jacobian(R, p, c, B, image, fit_shape) * np.repeat(sqrt_w, 2)[:, None]
         residual = r.ravel()
         gram = jac.T @ jac
         gradient = jac.T @ residual
@@ -221,6 +198,49 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
         if not accepted:
             break
     return _fit(R, p, c, basis, keypoints, image, value)
+
+
+def image_jacobian(rotation, position, coefficients, basis, image: ImageModel, with_shape: bool = True) -> np.ndarray:
+    """(2 n, 6 [+ K]) Jacobian of the pixels pi(R S_i(c) + p) of the n points of ``basis``
+    (K, n, 3) in (omega, p[, c]), R <- exp([omega]_x) R: d X / d omega = -[R S_i]_x,
+    d X / d p = I, d X / d c_k = R B_ki, through d pi / d X (and, under weak perspective, the
+    shared depth p_z)."""
+    fx, fy = image.intrinsics.fx, image.intrinsics.fy
+    RS = np.tensordot(coefficients, basis, axes=1) @ np.asarray(rotation).T
+    X = RS + position
+    n = len(X)
+    inv_z = 1.0 / image.depths(X, position)
+    dpi = np.zeros((n, 2, 3))
+    dpi[:, 0, 0] = fx * inv_z
+    dpi[:, 1, 1] = fy * inv_z
+    dpi_dp = dpi.copy()
+    dpi_dp[:, :, 2] = np.column_stack([-fx * X[:, 0], -fy * X[:, 1]]) * (inv_z ** 2)[:, None]
+    if not image.weak:                       # the depth is Z_i = X_z (pinhole) or p_z (weak)
+        dpi = dpi_dp
+    skew = np.zeros((n, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = RS[:, 2], -RS[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = -RS[:, 2], RS[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = RS[:, 1], -RS[:, 0]
+    blocks = [np.einsum('nij,njk->nik', dpi, skew), dpi_dp]
+    if with_shape:
+        blocks.append(np.einsum('nij,njk->nik', dpi, np.einsum('ij,knj->nik', rotation, basis)))
+    return np.concatenate(blocks, axis=2).reshape(2 * n, -1)
+
+
+def shape_information(fit: PerspectiveFit, weights, basis, image: ImageModel) -> tuple[np.ndarray, np.ndarray]:
+    """What the data of one fit say about the coefficients, the pose marginalized: (H, g), the
+    Gauss-Newton model D(c_f + d) ~ D(c_f) + 2 g^T d + d^T H d of the data term
+    D = sum_i w_i |r_i|^2 with the pose re-optimized, H = H_cc - H_cp H_pp^-1 H_pc (Schur
+    complement of J^T W J) and g = g_c - H_cp H_pp^-1 g_p (g = J^T W r). Frames of one object
+    add their models; see shape_estimator.tracking."""
+    weights = np.asarray(weights, dtype=float)
+    used = np.flatnonzero(weights > 0)
+    sqrt_w = np.repeat(np.sqrt(weights[used]), 2)
+    jac = image_jacobian(fit.rotation, fit.position, fit.coefficients, basis[:, used, :], image) * sqrt_w[:, None]
+    residual = fit.residuals[used].ravel() * sqrt_w
+    gram, gradient = jac.T @ jac, jac.T @ residual
+    coupling = np.linalg.lstsq(gram[:6, :6], gram[:6, 6:], rcond=None)[0]           # H_pp^-1 H_pc
+    return gram[6:, 6:] - gram[6:, :6] @ coupling, gradient[6:] - coupling.T @ gradient[:6]
 
 
 def _fit(R, p, c, basis, keypoints, image, value) -> PerspectiveFit:
@@ -401,7 +421,12 @@ class CameraEstimate:
     coefficients s c) on the keypoints corrected to weak perspective, with inliers and the
     certificate of that problem; source: the hypothesis that won; suspect: why the estimate
     should not be trusted ('' when nothing is suspicious); reprojection_rms_px over the
-    inliers; start_position: the winning hypothesis' position before refinement.
+    inliers; weak_position: where weak perspective alone (footnote 2) would put the model
+    origin for this rotation and shape (the position itself without intrinsics); cost: the
+    truncated cost eq. (27) of the final fit over all visible keypoints plus its prior;
+    shape_information, shape_gradient: the data term's model in c at the estimate
+    (:func:`shape_information`), for fusing frames of one object; prior_weight: the prior's
+    weight in the final fit (pixels^2 per unit coefficient^2).
     """
 
     rotation: np.ndarray
@@ -412,8 +437,12 @@ class CameraEstimate:
     source: str
     suspect: str
     reprojection_rms_px: float
-    start_position: np.ndarray
+    weak_position: np.ndarray
     metric: bool
+    cost: float = float('nan')
+    shape_information: np.ndarray | None = None
+    shape_gradient: np.ndarray | None = None
+    prior_weight: float = 0.0
 
 
 class CameraShapeSharp:
@@ -583,11 +612,13 @@ class CameraShapeSharp:
         return Hypothesis('GNC', rotation, position, coefficients / scale)
 
     # ------------------------------------------------------------------ solve
-    def solve(self, keypoints, weights=None) -> CameraEstimate:
+    def solve(self, keypoints, weights=None, hypotheses=()) -> CameraEstimate:
         problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
-        return self.solve_problem(problem)
+        return self.solve_problem(problem, hypotheses)
 
-    def solve_problem(self, problem: ShapeProblem) -> CameraEstimate:
+    def solve_problem(self, problem: ShapeProblem, hypotheses=()) -> CameraEstimate:
+        """``hypotheses``: extra starts (Hypothesis, e.g. a track's prediction), explored first
+        and compared with the others on the same cost."""
         start = time.perf_counter()
         keypoints, visible = problem.keypoints, problem.weights > 0
         camera = self.image
@@ -603,6 +634,8 @@ class CameraShapeSharp:
         def supported(count: int) -> bool:
             return bool(candidates) and np.count_nonzero(min(candidates, key=lambda c: c.cost).inliers) >= count
 
+        for hypothesis in hypotheses:
+            explore(hypothesis)
         # Cheapest first: more minimal-sample hypotheses while the best is not decisive, GNC
         # (slow) only while none can be trusted.
         for source in (self._perspective_consensus, self._affine_consensus):
@@ -617,11 +650,13 @@ class CameraShapeSharp:
             raise ProblemError('keypoints', 'no pose hypothesis fits the keypoints (no consensus, GNC failed)')
         best = min(candidates, key=lambda c: c.cost)
         suspect = self._suspicion(best, candidates)
+        prior_weight = self.prior_weight(self.noise_bound / 3.0)
         for _ in range(PRIOR_ROUNDS if self.shape_prior > 0 else 0):
+            noise_px = self._noise_level(best)
+            prior_weight = self.prior_weight(noise_px)
             best = self._robust_fit(best.source, best.fit.rotation, best.fit.position, best.fit.coefficients,
-                                    keypoints, visible, camera, fit_shape=True,
-                                    noise_px=self._noise_level(best))
-        return self._estimate(problem, best, camera, suspect, start)
+                                    keypoints, visible, camera, fit_shape=True, noise_px=noise_px)
+        return self._estimate(problem, best, camera, suspect, start, prior_weight)
 
     def _noise_level(self, fit: RobustFit) -> float:
         """The pixel noise sigma the fit's inlier residuals imply: 2 n equations less the 6 pose
@@ -643,7 +678,7 @@ class CameraShapeSharp:
         return ''
 
     def _estimate(self, problem: ShapeProblem, best: RobustFit, camera: ImageModel, suspect: str,
-                  start: float) -> CameraEstimate:
+                  start: float, prior_weight: float) -> CameraEstimate:
         fit, inliers = best.fit, best.inliers
         shape = metric_shape(self.basis, fit.coefficients)
         corrected, reference_depth = weak_perspective_keypoints(fit.rotation, fit.position, shape,
@@ -662,8 +697,14 @@ class CameraShapeSharp:
         weak = Estimate(rotation=fit.rotation, translation=translation, coefficients=coefficients,
                         objective=objective, certificate=certificate, solver=self.name, solve_time_s=elapsed,
                         inliers=inliers, weights=inliers.astype(float), inner_solver=best.source)
+        information, gradient = shape_information(fit, np.where(inliers, problem.weights, 0.0), self.basis, camera)
+        weak_position = fit.position
+        if not camera.weak and np.count_nonzero(inliers) >= 3:
+            weak_position = weak_perspective_position(fit.rotation, shape[inliers], problem.keypoints[inliers],
+                                                      scale, intrinsics)
         return CameraEstimate(fit.rotation, fit.position, fit.coefficients, float(scale), weak, best.source,
-                              suspect, rms, fit.position, self.intrinsics is not None)
+                              suspect, rms, weak_position, self.intrinsics is not None, best.cost,
+                              information, gradient, prior_weight)
 
     def _certificate(self, weak_problem: ShapeProblem, rotation, coefficients, objective: float) -> Certificate:
         certifier = self.certifier

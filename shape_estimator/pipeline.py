@@ -361,7 +361,7 @@ class EstimationPipeline:
             rotation, position = found.rotation, found.position * units_factor
             keypoints_camera = (np.tensordot(found.coefficients, model.shapes, axes=1) @ rotation.T
                                 + found.position) * units_factor
-            perspective = MetricPose(rotation, position, found.start_position * units_factor, True,
+            perspective = MetricPose(rotation, position, found.weak_position * units_factor, True,
                                      found.reprojection_rms_px, f'perspective fit from the {found.source} hypothesis')
         else:
             rotation, position = image_plane_pose(estimate.rotation, estimate.translation)

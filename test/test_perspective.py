@@ -10,9 +10,10 @@ import pytest
 
 from shape_estimator.camera import Intrinsics
 from shape_estimator.models import BasisModel, load_model
-from shape_estimator.perspective import (CameraShapeSharp, ImageModel, consensus_pose, consensus_weak_perspective,
-                                         metric_shape, perspective_residuals, planarity, reflection_twins, refine,
-                                         truncated_cost, weak_perspective_keypoints)
+from shape_estimator.perspective import (CameraShapeSharp, Hypothesis, ImageModel, consensus_pose,
+                                         consensus_weak_perspective, metric_shape, perspective_residuals, planarity,
+                                         reflection_twins, refine, shape_information, truncated_cost,
+                                         weak_perspective_keypoints)
 from shape_estimator.problem import ShapeProblem
 from shape_estimator.resources import resolve_share_path
 from shape_estimator.rotations import exp_so3, random_rotation, rotation_angle_deg
@@ -272,6 +273,41 @@ def test_too_few_inliers_are_suspect():
     assert found.suspect.startswith('5 inliers')
     clean = solver.solve(scene.keypoints, scene.weights)
     assert clean.suspect == '' and rotation_angle_deg(clean.rotation, scene.truth.rotation) < 2.0
+
+
+def test_shape_information_is_the_curvature_of_the_data_term_with_the_pose_reoptimized():
+    scene = car_view(17, depth=10.0, noise_px=0.0, missing_rate=0.0)
+    truth = scene.truth
+    weights = np.ones(len(scene.keypoints))
+    fit = refine(truth.rotation, truth.position, truth.metric_coefficients, scene.keypoints, weights, CAR.shapes,
+                 PINHOLE, fit_shape=False)
+    information, gradient = shape_information(fit, weights, CAR.shapes, PINHOLE)
+    np.testing.assert_allclose(gradient, 0.0, atol=1e-6)                    # an exact fit: no slope
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        direction = rng.normal(size=len(CAR.shapes))
+        direction -= direction.mean()                                      # stays on sum c = 1
+        direction *= 1e-3 / np.linalg.norm(direction)
+        moved = truth.metric_coefficients + direction
+        again = refine(truth.rotation, truth.position, moved, scene.keypoints, weights, CAR.shapes, PINHOLE,
+                       fit_shape=False, iterations=50)
+        data = float(np.sum(again.residual_norms_sq()))                    # D(c + d), pose re-optimized
+        assert data == pytest.approx(direction @ information @ direction, rel=0.05)
+
+
+def test_extra_hypotheses_are_explored_and_compared():
+    scene = car_view(18, depth=12.0, noise_px=1.0, outlier_rate=0.3)
+    truth = scene.truth
+    solver = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=INTRINSICS, certify_evaluations=0,
+                              sdp_fallback=False)
+    plain = solver.solve(scene.keypoints, scene.weights)
+    hinted = solver.solve(scene.keypoints, scene.weights,
+                          hypotheses=[Hypothesis('track', truth.rotation, truth.position, truth.metric_coefficients)])
+    assert hinted.cost <= plain.cost + 1e-9
+    assert rotation_angle_deg(hinted.rotation, truth.rotation) < 2.0
+    wrong = Hypothesis('track', exp_so3([0.0, 0.0, np.pi]) @ truth.rotation, truth.position, truth.metric_coefficients)
+    misled = solver.solve(scene.keypoints, scene.weights, hypotheses=[wrong])
+    assert rotation_angle_deg(misled.rotation, truth.rotation) < 2.0      # a wrong hint loses on the cost
 
 
 def test_bad_options_name_the_option():
