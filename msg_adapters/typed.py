@@ -88,6 +88,13 @@ def register_rosbags_types(typestore) -> bool:
     return True
 
 
+def message_type():
+    """The rclpy class of the per-frame message, ShapeEstimateArray (for publishers and
+    subscriptions; needs the built package)."""
+    from shape_estimator_msgs.msg import ShapeEstimateArray
+    return ShapeEstimateArray
+
+
 # ---------------------------------------------------------------------------- results -> message
 def _float(value, if_nan: float = 0.0) -> float:
     value = float(value)
