@@ -32,6 +32,7 @@ from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import estimates as estimate_messages
+from msg_adapters import typed as typed_messages
 from msg_adapters.camera_info import intrinsics_from_camera_info
 from msg_adapters.keypoints import INPUT_TYPES, frame_from_message, message_type, stamp_to_ns
 from shape_estimator.camera import Intrinsics
@@ -196,6 +197,7 @@ class ShapeEstimatorNode(Node):
         self._coefficients = self.create_publisher(Float64MultiArray, '~/coefficients', 10)
         self._certificates = self.create_publisher(DiagnosticArray, '~/certificates', 10)
         self._markers = self.create_publisher(MarkerArray, '~/markers', 10)
+        self._estimates = self.create_publisher(typed_messages.message_type(), '~/estimates', 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         input_qos = qos_profile_sensor_data if self._values['input_qos'] == 'best_effort' else QoSProfile(depth=10)
         self._subscription = self.create_subscription(message_class, 'keypoints', self._on_keypoints, input_qos)
@@ -376,6 +378,8 @@ class ShapeEstimatorNode(Node):
         self._publish(self._poses, estimate_messages.poses_message(result, stamp_ns))
         self._publish(self._coefficients, estimate_messages.coefficients_message(result, num_coefficients))
         self._publish(self._certificates, estimate_messages.certificates_message(result, stamp_ns, self._name_prefix))
+        self._publish(self._estimates, typed_messages.estimates_message(result, stamp_ns,
+                                                                        values['coefficient_output']))
         if values['publish_markers']:
             edges = {category: model.edges for category, model in pipeline.models.items()}
             self._publish(self._markers, estimate_messages.markers_message(result, stamp_ns, edges,
