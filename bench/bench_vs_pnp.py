@@ -1,4 +1,4 @@
-"""Issue 14: the pipeline as shipped against the ten lines a ROS user writes today,
+"""The pipeline as shipped against the ten lines a ROS user writes today,
 ``cv2.solvePnPRansac`` on one rigid mean model, on perspective views of the shipped car.
 
 Settings (views drawn here, each from its own seed; shape_estimator.synth.generate_scene on
@@ -40,7 +40,7 @@ or no estimate), certified rate, median time per detection, and the mean shape's
 error. A failed or rejected estimate counts as infinitely wrong in every percentile (a
 median is inf, null in the JSON, when half the views have none). For the pipeline also the
 status the node publishes (msg_adapters.estimates.level_of: OK, WARN, ERROR) and the split
-of issue 14: WARN or ERROR on >= 90 % of the catastrophic failures, on <= 10 % of the
+of the targets: WARN or ERROR on >= 90 % of the catastrophic failures, on <= 10 % of the
 good estimates.
 
     PYTHONPATH=. .venv/bin/python bench/bench_vs_pnp.py [--views 50] [--settings image,bbox,demo,weak]
@@ -641,11 +641,10 @@ def main(argv=None) -> int:
               f'(WARN {split["catastrophic_warn"]}, ERROR {split["catastrophic_error"]});'
               f' good {split["good"]:4d}, flagged {_percent(split["flagged_share_of_good"]):>4s}')
     print()
-    print('Targets of issue 14:')
+    print('Targets:')
     print(format_targets(results, overall_split))
 
     report = {
-        'issue': 14,
         'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
         'source': source_state(),
         'machine': {**machine_info(), 'opencv': cv2.__version__, 'opencv_threads': cv2.getNumThreads(),
