@@ -1,9 +1,12 @@
 """Pipeline results -> output messages, and node health -> /diagnostics.
 
-Every per-frame message lists the detections in input order, so that entry i of the
-PoseArray, row i of the coefficients and status i of the certificates describe the same
-detection. A rejected detection (ERROR status) keeps its slot: its pose and its coefficient
-row are NaN.
+The certificates (DiagnosticArray) list every detection of a frame in input order, one status
+each, rejected ones included (ERROR). The PoseArray and the coefficient rows list only the
+estimated detections, in the same order, so that no message carries NaN (RViz drops a whole
+PoseArray that contains one): the status of an estimated detection has ``pose_index``, its
+position in the PoseArray and its row in the coefficients; a rejected one has none. Each
+status also carries its ``coefficients`` (space-separated), so that they can be matched to
+the frame by the certificates' header (the Float64MultiArray has none).
 """
 from __future__ import annotations
 
@@ -21,7 +24,6 @@ from shape_estimator.pipeline import DetectionResult, FrameResult
 from .keypoints import ns_to_stamp
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
-NAN = float('nan')
 
 
 def level_of(result: DetectionResult) -> bytes:
@@ -43,12 +45,15 @@ def _key_values(values: Mapping) -> list:
             for key, value in values.items()]
 
 
-def certificate_values(result: DetectionResult) -> dict:
-    """The KeyValues of one detection's status (strings; booleans 'true'/'false', numbers repr)."""
+def certificate_values(result: DetectionResult, pose_index: int | None = None) -> dict:
+    """The KeyValues of one detection's status (strings; booleans 'true'/'false', numbers repr).
+    ``pose_index``: its slot in the PoseArray and coefficient rows (estimated detections)."""
     values = {'index': result.index, 'category': result.category, 'solver': result.solver,
               'certified': result.certified, 'solve_ms': float(result.solve_ms)}
     if not result.ok:
         return values
+    if pose_index is not None:
+        values['pose_index'] = int(pose_index)
     estimate, certificate = result.estimate, result.estimate.certificate
     values.update({
         'relative_gap': float(certificate.relative_gap),
@@ -59,8 +64,10 @@ def certificate_values(result: DetectionResult) -> dict:
         'iterations': int(estimate.iterations),
         'scale': float(result.scale),
         'metric': result.metric,
-        'depth': float(result.depth),
     })
+    if result.metric:
+        values['depth'] = float(result.depth)
+    values['coefficients'] = ' '.join(repr(float(c)) for c in result.coefficients)
     if estimate.inliers is not None:   # one '0'/'1' per keypoint, for inlier precision and recall
         values['inlier_mask'] = ''.join('1' if inlier else '0' for inlier in estimate.inliers)
     if result.perspective is not None:
@@ -74,8 +81,14 @@ def _header(frame: FrameResult, fallback_stamp_ns: int) -> Header:
     return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame.frame_id)
 
 
+def estimated(frame: FrameResult) -> list:
+    """The estimated detections of a frame, in order: entry i is pose i and coefficient row i."""
+    return [result for result in frame.results if result.ok]
+
+
 def certificates_message(frame: FrameResult, stamp_ns: int, name_prefix: str) -> DiagnosticArray:
     statuses = []
+    slots = {id(result): i for i, result in enumerate(estimated(frame))}
     for result in frame.results:
         if result.ok:
             message = result.estimate.certificate.reason or ('certified' if result.certified else 'not certified')
@@ -83,7 +96,7 @@ def certificates_message(frame: FrameResult, stamp_ns: int, name_prefix: str) ->
             message = result.error
         statuses.append(DiagnosticStatus(level=level_of(result), name=f'{name_prefix}: detection {result.index}',
                                          message=message, hardware_id=result.category,
-                                         values=_key_values(certificate_values(result))))
+                                         values=_key_values(certificate_values(result, slots.get(id(result))))))
     return DiagnosticArray(header=_header(frame, stamp_ns), status=statuses)
 
 
@@ -96,29 +109,35 @@ def rejected_frame_message(error: str, stamp_ns: int, frame_id: str, name_prefix
     return DiagnosticArray(header=_header(frame, stamp_ns), status=[status])
 
 
+def failed_frame_message(error: str, stamp_ns: int, frame_id: str, name_prefix: str) -> DiagnosticArray:
+    """The answer to a frame without detections that could not be estimated: one ERROR status."""
+    frame = FrameResult(stamp_ns, frame_id)
+    status = DiagnosticStatus(level=ERROR, name=f'{name_prefix}: frame', message=f'frame not estimated: {error}')
+    return DiagnosticArray(header=_header(frame, stamp_ns), status=[status])
+
+
 def poses_message(frame: FrameResult, stamp_ns: int) -> PoseArray:
+    """The poses of the estimated detections (a rejected detection has none: see the module
+    docstring), in order."""
     poses = []
-    for result in frame.results:
+    for result in estimated(frame):
         pose = Pose()
-        if result.ok:
-            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in result.position)
-            q = result.quaternion
-            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
-        else:
-            pose.position.x = pose.position.y = pose.position.z = NAN
-            pose.orientation.x = pose.orientation.y = pose.orientation.z = pose.orientation.w = NAN
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in result.position)
+        q = result.quaternion
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
         poses.append(pose)
     return PoseArray(header=_header(frame, stamp_ns), poses=poses)
 
 
 def coefficients_message(frame: FrameResult, num_coefficients: int) -> Float64MultiArray:
-    """layout [detections D, coefficients K] with K = ``num_coefficients`` (the largest K of the
-    loaded models, so that the layout is the same for every frame); rows of models with fewer
-    shapes and rows of rejected detections are padded with NaN."""
-    rows = np.full((len(frame.results), num_coefficients), np.nan)
-    for row, result in enumerate(frame.results):
-        if result.ok:
-            rows[row, :len(result.coefficients)] = result.coefficients
+    """layout [estimated detections D, coefficients K] with K = ``num_coefficients`` (the
+    largest K of the loaded models, so that the layout is the same for every frame); row i is
+    the detection of pose i; rows of models with fewer shapes are padded with 0 (a basis shape
+    the model does not have has weight 0)."""
+    results = estimated(frame)
+    rows = np.zeros((len(results), num_coefficients))
+    for row, result in enumerate(results):
+        rows[row, :len(result.coefficients)] = result.coefficients
     message = Float64MultiArray()
     message.layout.dim = [
         MultiArrayDimension(label='detections', size=rows.shape[0], stride=rows.size),

@@ -1,6 +1,5 @@
 """Pure message conversions (no DDS): keypoint messages <-> frames, results -> messages,
 CameraInfo -> intrinsics."""
-import math
 
 import numpy as np
 import pytest
@@ -254,20 +253,23 @@ def test_header_falls_back_to_the_given_stamp():
     assert estimates.poses_message(frame, 7_000_000_003).header.stamp.nanosec == 3
 
 
-def test_poses_keep_slots_with_nan_for_rejected_detections():
+def test_poses_of_estimated_detections_only_no_nan():
     message = estimates.poses_message(FRAME, 0)
-    assert len(message.poses) == 3
+    assert len(message.poses) == 2                    # the rejected detection 2 has no pose
     assert (message.poses[1].position.z, message.poses[1].orientation.z) == (21.0, 0.6)
-    assert math.isnan(message.poses[2].position.x) and math.isnan(message.poses[2].orientation.w)
+    certificates = estimates.certificates_message(FRAME, 0, '/n')
+    assert [estimates.status_values(s).get('pose_index') for s in certificates.status] == ['0', '1', None]
 
 
-def test_coefficients_layout_pads_with_nan():
+def test_coefficients_rows_of_estimated_detections_padded_with_zero():
     message = estimates.coefficients_message(FRAME, 3)
-    assert [(d.size, d.stride) for d in message.layout.dim] == [(3, 9), (3, 3)]
-    rows = np.array(message.data).reshape(3, 3)
+    assert [(d.size, d.stride) for d in message.layout.dim] == [(2, 6), (3, 3)]
+    rows = np.array(message.data).reshape(2, 3)
     np.testing.assert_allclose(rows[0], [1 / 6, 2 / 6, 3 / 6])
-    np.testing.assert_allclose(rows[1, :2], [1 / 6, 2 / 6])
-    assert np.isnan(rows[1, 2]) and np.all(np.isnan(rows[2]))
+    np.testing.assert_allclose(rows[1], [1 / 6, 2 / 6, 0.0])
+    # the same coefficients in the stamped certificates
+    values = estimates.status_values(estimates.certificates_message(FRAME, 0, '/n').status[1])
+    np.testing.assert_allclose([float(c) for c in values['coefficients'].split()], [1 / 6, 2 / 6])
 
 
 def test_markers_spheres_and_edges():
