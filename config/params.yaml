@@ -39,16 +39,21 @@
     # Online behaviour.
     queue_depth: 1              # frames waiting for the solver; the oldest is dropped when full
     solver_processes: 2         # worker processes solving frames in parallel (one per core); 0: in the node
+    blas_threads: 1             # BLAS threads of the node and of each solver process (0: one per core). Read-only.
     max_detections: 32          # messages with more detections are rejected
     max_pixel_coordinate: 100000.0
 
-    # Intrinsics (pixels). fx, fy > 0 make poses metric in the camera optical frame;
-    # with use_camera_info (read-only) the camera_info topic overrides them.
+    # Intrinsics (pixels). fx, fy > 0 make poses metric in the camera optical frame.
+    # use_camera_info (read-only): the camera_info topic's instead (fx..cy ignored); frames are
+    # answered with ERROR and no pose until the first CameraInfo arrives.
     fx: 0.0
     fy: 0.0
     cx: 0.0
     cy: 0.0
     use_camera_info: false
+    # Frame id of the outputs when the input has none (Float32MultiArray, an empty header
+    # frame id) and no CameraInfo gives one.
+    frame_id: camera_optical_frame
 
     # Output.
     publish_markers: true

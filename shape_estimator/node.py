@@ -5,14 +5,20 @@ shape_estimator.pipeline does the estimation. The subscription callback converts
 enqueues (a bounded deque of ``queue_depth`` that keeps the newest frames and counts what it
 drops); one worker thread solves, so the executor is never blocked by a solve. With
 ``solver_processes`` > 0 that thread hands frames to as many worker processes
-(shape_estimator.parallel) and publishes their results in arrival order of the frames.
-Parameters are validated in an on-set-parameters callback that builds the new pipeline before
-accepting; the worker picks it up at its next frame. See README.md, "The ROS 2 node".
+(shape_estimator.parallel) and publishes their results in arrival order of the frames; a
+worker that dies costs only the frame it held (answered with ERROR) and is replaced.
+Parameters are validated synchronously in an on-set-parameters callback (models loaded,
+settings checked); the new pipeline is then built off the executor (in the worker processes,
+or a builder thread) while frames are still solved with the previous one, and applies once
+built. Every frame received is processed, dropped, rejected or failed with a reason, and the
+health report counts each. See README.md, "The ROS 2 node".
 """
 from __future__ import annotations
 
 import collections
 import concurrent.futures
+import dataclasses
+import os
 import sys
 import threading
 import time
@@ -26,7 +32,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
@@ -37,15 +43,20 @@ from msg_adapters.camera_info import intrinsics_from_camera_info
 from msg_adapters.keypoints import INPUT_TYPES, frame_from_message, message_type, stamp_to_ns
 from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import DetectionError
-from shape_estimator.parallel import ProcessPool
-from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, EstimationPipeline, PipelineConfig,
-                                      load_models)
+from shape_estimator.parallel import PipelineSpec, ProcessPool, WorkerDied, blas_threads, limit_blas_threads
+from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, DetectionResult, EstimationPipeline,
+                                      FrameResult, PipelineConfig, load_models)
 from shape_estimator.problem import ProblemError
-from shape_estimator.solvers import SOLVERS
+from shape_estimator.solvers import BNB_SOLVERS, SOLVERS
 
 NODE_NAME = 'shape_estimator'
 INPUT_QOS = ('best_effort', 'reliable')
 LATENCY_WINDOW = 200       # frames over which the health report's percentiles are taken
+STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, never for a solve
+# A latched CameraInfo (reliable, transient local) is received by a second subscription; the
+# sensor-data one matches best-effort and reliable volatile publishers.
+CAMERA_INFO_LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LEVEL_NAMES = {estimate_messages.OK: 'ok', estimate_messages.WARN: 'warn', estimate_messages.ERROR: 'error'}
 
 
@@ -105,7 +116,12 @@ PARAMETERS = {
     'fy': _floating('Focal length y (pixels).', 0.0, 1e7, 0.0),
     'cx': _floating('Principal point x (pixels).', -1e7, 1e7, 0.0),
     'cy': _floating('Principal point y (pixels).', -1e7, 1e7, 0.0),
-    'use_camera_info': _plain('Subscribe to camera_info; its intrinsics override fx, fy, cx, cy.', False, True),
+    'use_camera_info': _plain('Subscribe to camera_info and use its intrinsics (fx, fy, cx, cy are then ignored); '
+                              'until one is received, frames are answered with ERROR and no pose.', False, True),
+    'frame_id': _plain('Frame id of the outputs when the input has none (Float32MultiArray, or an empty header '
+                       'frame id) and no CameraInfo gives one.', 'camera_optical_frame'),
+    'blas_threads': _integer('BLAS/OpenMP threads of the node and of each solver process (set by the node at '
+                             'start); 0 = the libraries\' default (one per core).', 0, 64, 1, True),
     'publish_markers': _plain('Publish ~/markers.', True),
     'marker_scale': _floating('Keypoint sphere diameter in pose units (metres with intrinsics, else pixels).',
                               1e-6, 1e6, 0.05),
@@ -123,27 +139,33 @@ PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certi
 
 @dataclass(frozen=True)
 class PendingFrame:
-    frame: object            # shape_estimator.detections.Frame
+    frame: object            # shape_estimator.detections.Frame (its frame_id already the output's)
     stamp_ns: int            # header stamp, or the node clock at reception when there is none
     received: float          # time.monotonic() at reception
 
 
 class Health:
-    """Counters and latency windows for the /diagnostics report (thread-safe)."""
+    """Counters and latency windows for the /diagnostics report (thread-safe).
+
+    Every frame received is, at any time, exactly one of: rejected (unreadable message),
+    dropped (queue full), queued, in flight (in a solver), processed (published), failed
+    (answered with ERROR without an estimate: a solver process died with it, no CameraInfo
+    yet, an error). The node changes the queue and these counters together under its lock,
+    so ``frames_unaccounted`` in the report is 0 unless there is a bug."""
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.received = self.rejected = self.processed = self.dropped = 0
+        self.received = self.rejected = self.processed = self.dropped = self.failed = self.in_flight = 0
         self.detections = collections.Counter()      # 'ok', 'warn', 'error'
         self.latency_ms = collections.deque(maxlen=LATENCY_WINDOW)
         self.process_ms = collections.deque(maxlen=LATENCY_WINDOW)
-        self._last = (time.monotonic(), 0, 0, 0)
+        self._last = (time.monotonic(), 0, 0, 0, 0)
 
-    def report(self) -> tuple[dict, int]:
-        """(values, frames dropped since the last report)."""
+    def report(self, queue_length: int) -> tuple[dict, int, int]:
+        """(values, frames dropped since the last report, frames failed since the last report)."""
         now = time.monotonic()
         with self.lock:
-            then, received, processed, dropped = self._last
+            then, received, processed, dropped, failed = self._last
             elapsed = max(now - then, 1e-9)
             latency = np.array(self.latency_ms)
             process = np.array(self.process_ms)
@@ -154,7 +176,11 @@ class Health:
                 'frames_received': self.received,
                 'frames_processed': self.processed,
                 'frames_dropped': self.dropped,
+                'frames_failed': self.failed,
+                'frames_in_flight': self.in_flight,
                 'messages_rejected': self.rejected,
+                'frames_unaccounted': self.received - (self.processed + self.dropped + self.failed + self.rejected
+                                                       + self.in_flight + queue_length),
                 'detections_ok': self.detections['ok'],
                 'detections_warn': self.detections['warn'],
                 'detections_error': self.detections['error'],
@@ -163,9 +189,9 @@ class Health:
                 for q in (50, 90, 99):
                     values[f'{name}_p{q}_ms'] = float(np.percentile(window, q)) if window.size else float('nan')
             values['latency_max_ms'] = float(latency.max()) if latency.size else float('nan')
-            dropped_now = self.dropped - dropped
-            self._last = (now, self.received, self.processed, self.dropped)
-        return values, dropped_now
+            dropped_now, failed_now = self.dropped - dropped, self.failed - failed
+            self._last = (now, self.received, self.processed, self.dropped, self.failed)
+        return values, dropped_now, failed_now
 
 
 class ShapeEstimatorNode(Node):
@@ -174,24 +200,43 @@ class ShapeEstimatorNode(Node):
         for name, (default, descriptor) in PARAMETERS.items():
             self.declare_parameter(name, default, descriptor)
         self._values = {name: self.get_parameter(name).value for name in PARAMETERS}
+        # BLAS thread pools: the libraries loaded so far now, those loaded later (and the
+        # solver processes) through the environment.
+        self._blas_node = limit_blas_threads(self._values['blas_threads'])
         self._input_type = self._values['input_type']
         message_class = message_type(self._input_type)            # DetectionError for a bad input_type
         if self._values['input_qos'] not in INPUT_QOS:
             raise ProblemError('input_qos', f'must be one of {INPUT_QOS}, got {self._values["input_qos"]!r}')
+        self._use_camera_info = bool(self._values['use_camera_info'])
         self._camera_intrinsics = None                            # from CameraInfo, when subscribed
-        self._pipeline = self._build_pipeline(self._values, None)
-        # Worker processes start before the subscription exists: no input waits for them.
-        self._pool = None
-        if self._values['solver_processes'] > 0:
-            self._pool = ProcessPool(self._values['solver_processes'])
-            self._pool.warm_up()
-            concurrent.futures.wait(self._pool.prime(self._pipeline))
-        self._lock = threading.Condition()                        # guards the queue and the pipeline swap
-        self._frames = collections.deque(maxlen=self._values['queue_depth'])
-        self._publish_lock = threading.Lock()
+        self._camera_frame_id = ''
+        self._lock = threading.Condition()                        # the queue, the counters, the active pipeline
         self._health = Health()
         self._stop = threading.Event()
+        self._fatal = ''                                          # why the worker thread gave up
+        self._apply_error = ''                                    # a change whose build failed
+        self._active = self._validate(self._values)               # PipelineSpec: what frames are solved with
+        self._pipeline = None                                     # its EstimationPipeline (solver_processes 0)
+        self._pending = collections.deque()                       # specs being built, oldest first
+        self._pool = None
+        self._builder = None
+        if self._values['solver_processes'] > 0:
+            # Worker processes start and build before the subscription exists: no input waits for them.
+            self._pool = ProcessPool(self._values['solver_processes'], threads=self._values['blas_threads'])
+            try:
+                self._pool.warm_up()
+                self._pool.prepare(self._active).result(timeout=300)
+            except BaseException:
+                self._pool.shutdown()
+                raise
+        else:
+            self._pipeline = EstimationPipeline(self._active.models, self._active.config)
+            self._builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='shape_estimator_build')
+        self._blas_node = limit_blas_threads(self._values['blas_threads'])   # and what the build loaded
+        self._frames = collections.deque(maxlen=self._values['queue_depth'])
+        self._publish_lock = threading.Lock()
         self._name_prefix = self.get_fully_qualified_name()
+        self._restarts_reported = 0
 
         self._poses = self.create_publisher(PoseArray, '~/poses', 10)
         self._coefficients = self.create_publisher(Float64MultiArray, '~/coefficients', 10)
@@ -201,61 +246,120 @@ class ShapeEstimatorNode(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         input_qos = qos_profile_sensor_data if self._values['input_qos'] == 'best_effort' else QoSProfile(depth=10)
         self._subscription = self.create_subscription(message_class, 'keypoints', self._on_keypoints, input_qos)
-        if self._values['use_camera_info']:
-            self._camera_subscription = self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info,
-                                                                 qos_profile_sensor_data)
+        if self._use_camera_info:
+            self._camera_subscriptions = [
+                self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info, qos)
+                for qos in (qos_profile_sensor_data, CAMERA_INFO_LATCHED_QOS)]
         self._timer = self.create_timer(self._values['diagnostics_period_s'], self._publish_health)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # SIGINT/SIGTERM shut the context down: stop publishing and solving at once.
         self.context.on_shutdown(self._stop.set)
         work = self._work if self._pool is None else self._work_in_processes
-        self._worker = threading.Thread(target=work, name='shape_estimator_worker', daemon=True)
+        self._worker = threading.Thread(target=self._guarded, args=(work,), name='shape_estimator_worker',
+                                        daemon=True)
         self._worker.start()
+        intrinsics = 'poses metric once a CameraInfo is received' if self._use_camera_info else \
+            ('metric poses' if self._active.config.intrinsics else 'image-plane poses')
         self.get_logger().info(
             f'{self._input_type} on {self._subscription.topic_name}, solver {self._values["solver"]}, '
-            f'categories {", ".join(self._values["categories"])}, '
-            f'{"metric" if self._pipeline.config.intrinsics else "image-plane"} poses')
+            f'categories {", ".join(self._values["categories"])}, {intrinsics}')
 
     # ------------------------------------------------------------------ configuration
     def _intrinsics(self, values) -> Intrinsics | None:
-        if self._camera_intrinsics is not None:
-            return self._camera_intrinsics
+        if self._use_camera_info:
+            return self._camera_intrinsics              # None until a CameraInfo arrives
         if values['fx'] > 0 and values['fy'] > 0:
             return Intrinsics(values['fx'], values['fy'], values['cx'], values['cy'])
         return None
 
-    def _build_pipeline(self, values, previous: EstimationPipeline | None) -> EstimationPipeline:
-        """Validate a full set of parameter values and build the pipeline they describe."""
+    def _validate(self, values, intrinsics=False) -> PipelineSpec:
+        """Check a full set of parameter values (synchronously: models are loaded, settings
+        validated; the solvers are built later) and return the spec they describe."""
         categories, files = list(values['categories']), list(values['model_files'])
-        if previous is not None and categories == list(self._values['categories']) \
+        active = getattr(self, '_active', None)
+        if active is not None and categories == list(self._values['categories']) \
                 and files == list(self._values['model_files']):
-            models = previous.models
+            models = active.models
         else:
             models = load_models(categories, files)
         if values['default_category'] not in models:
             raise ProblemError('default_category', f'{values["default_category"]!r} is not in categories '
                                f'({", ".join(categories)})')
-        config = PipelineConfig(intrinsics=self._intrinsics(values),
-                                **{name: values[name] for name in PIPELINE_PARAMETERS})
-        return EstimationPipeline(models, config, previous)
+        config = PipelineConfig(intrinsics=self._intrinsics(values) if intrinsics is False else intrinsics,
+                                **{name: values[name] for name in PIPELINE_PARAMETERS}).validate()
+        # A solver-specific rule the settings' validate() does not know (the branch and bound's
+        # constructor checks it, but solvers are now built after the change is accepted).
+        if config.solver in BNB_SOLVERS and config.alpha != 0:
+            raise ProblemError('alpha', f'{config.solver} has no lasso term (its scale is fixed by sum(alpha) = 1); '
+                               f'use alpha = 0, got {config.alpha}')
+        if active is not None and models is active.models and config == active.config:
+            return active
+        return PipelineSpec(models, config)
+
+    def _request(self, spec: PipelineSpec) -> None:
+        """Build ``spec`` off the executor (in the solver processes, or the builder thread); it
+        becomes the active pipeline once built, newer requests winning."""
+        with self._lock:
+            if spec is self._active or any(spec is pending for pending in self._pending):
+                return
+            self._pending.append(spec)
+        if self._pool is not None:
+            future = self._pool.prepare(spec)
+        else:
+            future = self._builder.submit(self._build_in_process, spec)
+        future.add_done_callback(lambda done: self._on_built(spec, done))
+
+    def _build_in_process(self, spec: PipelineSpec) -> EstimationPipeline:
+        with self._lock:
+            previous = self._pipeline
+        return EstimationPipeline(spec.models, spec.config, previous)
+
+    def _on_built(self, spec: PipelineSpec, future) -> None:
+        try:
+            pipeline = future.result()
+        except concurrent.futures.CancelledError:
+            return
+        except Exception as error:   # PipelineBuildError, ProblemError: the settings were valid, the build not
+            with self._lock:
+                if spec in self._pending:
+                    self._pending.remove(spec)
+                self._apply_error = f'parameter change not applied: {error}; still solving with the previous settings'
+            self.get_logger().error(self._apply_error)
+            return
+        with self._lock:
+            if spec in self._pending:
+                self._pending.remove(spec)
+            if spec.generation > self._active.generation:
+                self._active = spec
+                if self._pool is None:
+                    self._pipeline = pipeline
+                self._apply_error = ''
+            self._lock.notify_all()
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
+        start = time.perf_counter()
         values = dict(self._values)
         values.update({parameter.name: parameter.value for parameter in parameters})
         try:
-            pipeline = self._build_pipeline(values, self._pipeline)
+            spec = self._validate(values)
         except (ProblemError, DetectionError, OSError) as error:   # ModelError and ResourceError included
             self.get_logger().warning(f'parameter change refused: {error}')
             return SetParametersResult(successful=False, reason=str(error))
-        if self._pool is not None:
-            self._pool.prime(pipeline)       # the workers build it now, not on the next frames
         with self._lock:
-            self._pipeline = pipeline
             if values['queue_depth'] != self._frames.maxlen:
-                self._frames = collections.deque(self._frames, maxlen=values['queue_depth'])
+                frames = list(self._frames)
+                dropped = max(0, len(frames) - values['queue_depth'])
+                self._frames = collections.deque(frames[dropped:], maxlen=values['queue_depth'])
+                with self._health.lock:
+                    self._health.dropped += dropped
             self._values = values
+        try:
+            self._request(spec)
+        except RuntimeError as error:   # the solver processes are stopped (shutting down, or gave up)
+            return SetParametersResult(successful=False, reason=str(error))
         changed = ', '.join(f'{p.name}={p.value}' for p in parameters)
-        self.get_logger().info(f'parameters changed ({changed}); applies from the next frame')
+        self.get_logger().info(f'parameters changed ({changed}) in {1e3 * (time.perf_counter() - start):.1f} ms; '
+                               'they apply once the solvers are rebuilt (at once when nothing needs rebuilding)')
         return SetParametersResult(successful=True)
 
     def _on_camera_info(self, message: CameraInfo):
@@ -265,52 +369,103 @@ class ShapeEstimatorNode(Node):
             self.get_logger().error(f'ignoring camera_info: {error}',
                                     throttle_duration_sec=self._values['log_throttle_s'])
             return
-        if intrinsics == self._camera_intrinsics:
-            return
+        frame_id = message.header.frame_id
+        if intrinsics == self._camera_intrinsics and frame_id == self._camera_frame_id:
+            return                      # the usual case: the same CameraInfo with every image
         try:
-            pipeline = self._pipeline.reconfigured(intrinsics=intrinsics)
+            spec = self._validate(self._values, intrinsics=intrinsics)
         except ProblemError as error:   # e.g. a solver refusing the new aspect ratio
             self.get_logger().error(f'ignoring camera_info: {error}', throttle_duration_sec=self._values['log_throttle_s'])
             return
-        if self._pool is not None:
-            self._pool.prime(pipeline)
-        with self._lock:
+        first = self._camera_intrinsics is None
+        self._camera_frame_id = frame_id
+        if intrinsics != self._camera_intrinsics:
             self._camera_intrinsics = intrinsics
-            self._pipeline = pipeline
-        self.get_logger().info(f'intrinsics from camera_info: {intrinsics}')
+            try:
+                self._request(spec)
+            except RuntimeError:
+                return
+            self.get_logger().info(f'intrinsics from camera_info{" (first)" if first else ""}: {intrinsics}, '
+                                   f'frame {frame_id or "(empty)"}')
 
     # ------------------------------------------------------------------ input
+    def _frame_id(self, header_frame_id: str) -> str:
+        if header_frame_id:
+            return header_frame_id
+        if self._use_camera_info and self._camera_frame_id:
+            return self._camera_frame_id
+        return self._values['frame_id']
+
     def _on_keypoints(self, message):
         received = time.monotonic()
         now_ns = self.get_clock().now().nanoseconds
         header = getattr(message, 'header', None)
         stamp_ns = stamp_to_ns(header.stamp) if header is not None else now_ns
-        with self._health.lock:
-            self._health.received += 1
+        frame_id = self._frame_id(header.frame_id if header is not None else '')
         values = self._values
         try:
             frame = frame_from_message(self._input_type, message, values['categories'], values['default_category'],
                                        values['max_detections'])
         except Exception as error:   # DetectionError, and anything a hostile message provokes
             reason = str(error) if isinstance(error, DetectionError) else f'{type(error).__name__}: {error}'
-            self._reject(reason, stamp_ns, header.frame_id if header is not None else '')
+            with self._health.lock:
+                self._health.received += 1
+                self._health.rejected += 1
+            self._reject(reason, stamp_ns, frame_id)
             return
+        pending = PendingFrame(dataclasses.replace(frame, frame_id=frame_id), stamp_ns, received)
         with self._lock:
-            if len(self._frames) == self._frames.maxlen:
-                with self._health.lock:
+            waiting = self._use_camera_info and self._active.config.intrinsics is None
+            with self._health.lock:
+                self._health.received += 1
+                if waiting:
+                    self._health.in_flight += 1      # answered below, counted as failed there
+                elif len(self._frames) == self._frames.maxlen:
                     self._health.dropped += 1
-            self._frames.append(PendingFrame(frame, stamp_ns, received))
-            self._lock.notify()
+            if not waiting:
+                self._frames.append(pending)
+                self._lock.notify()
+        if waiting:
+            reason = (f'no CameraInfo received yet on {self._camera_subscriptions[0].topic_name}: poses would be '
+                      'in pixels, not metres' if self._camera_intrinsics is None else
+                      'CameraInfo received; the solvers are being rebuilt for its intrinsics')
+            self.get_logger().warning(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
+            self._fail_frame(pending, reason, self._active, values)
 
     def _reject(self, reason: str, stamp_ns: int, frame_id: str):
-        with self._health.lock:
-            self._health.rejected += 1
         self.get_logger().warning(f'rejected {self._input_type} message: {reason}',
                                   throttle_duration_sec=self._values['log_throttle_s'])
         self._publish(self._certificates, estimate_messages.rejected_frame_message(
             reason, stamp_ns, frame_id, self._name_prefix, self._input_type))
 
     # ------------------------------------------------------------------ worker
+    def _guarded(self, work):
+        """Run the worker loop; if it ever fails, say so and end the node (exit code 1), so that
+        a respawning launcher restarts it, instead of a live process that answers nothing."""
+        try:
+            work()
+        except BaseException as error:   # noqa: B902 - a bug must not leave a silent node
+            if self._stop.is_set():
+                return
+            self._fatal = f'worker thread failed: {type(error).__name__}: {error}'
+            self.get_logger().fatal(self._fatal)
+            self._stop.set()
+            try:
+                self.context.try_shutdown()
+            except Exception:            # noqa: B902 - already shutting down
+                pass
+
+    def _take(self, processes: int = 1):
+        """(pending, spec, pipeline, values) of the next frames, at most ``processes``; counts
+        them in flight. Call with self._lock held."""
+        taken = []
+        while self._frames and len(taken) < processes:
+            pending = self._frames.popleft()
+            with self._health.lock:
+                self._health.in_flight += 1
+            taken.append((pending, self._active, self._pipeline, self._values))
+        return taken
+
     def _work(self):
         while not self._stop.is_set():
             with self._lock:
@@ -318,22 +473,23 @@ class ShapeEstimatorNode(Node):
                     self._lock.wait(0.2)
                 if self._stop.is_set():
                     return
-                pending = self._frames.popleft()
-                pipeline = self._pipeline
-                values = self._values
-            if values['debug_solve_delay_s'] > 0 and self._stop.wait(values['debug_solve_delay_s']):
-                return
+                (pending, spec, pipeline, values), = self._take()
+            if values['debug_solve_delay_s'] > 0:
+                time.sleep(values['debug_solve_delay_s'])     # emulates a solve: not interruptible
+                if self._stop.is_set():
+                    return
             try:
                 result = pipeline.process(pending.frame)
-                self._publish_result(result, pending, pipeline, values)
             except Exception as error:   # keep serving; the next frame may be fine
-                self.get_logger().error(f'frame failed: {type(error).__name__}: {error}',
-                                        throttle_duration_sec=values['log_throttle_s'])
+                self._fail_frame(pending, f'frame failed: {type(error).__name__}: {error}', spec, values)
+                continue
+            self._publish_result(result, pending, spec, values)
 
     def _work_in_processes(self):
         """Keep up to solver_processes frames in the worker processes; publish the oldest as soon
         as it is done (frames stay in order: a consumer sees increasing stamps)."""
-        in_flight = collections.deque()      # (future, pending, pipeline, values), oldest first
+        in_flight = collections.deque()      # (future, pending, spec, values), oldest first
+        processes = self._pool.processes
 
         def wake(_future):
             with self._lock:
@@ -341,56 +497,81 @@ class ShapeEstimatorNode(Node):
 
         while True:
             with self._lock:
-                while not (self._stop.is_set() or (in_flight and in_flight[0][0].done())
-                           or (self._frames and len(in_flight) < self._pool.processes)):
+                while not (self._stop.is_set() or self._pool.failed or (in_flight and in_flight[0][0].done())
+                           or (self._frames and len(in_flight) < processes)):
                     self._lock.wait(0.2)
                 if self._stop.is_set():
                     break
-                while self._frames and len(in_flight) < self._pool.processes:
-                    pending, pipeline, values = self._frames.popleft(), self._pipeline, self._values
-                    future = self._pool.submit(pipeline, pending.frame, values['debug_solve_delay_s'])
-                    in_flight.append((future, pending, pipeline, values))
+                if self._pool.failed:
+                    raise RuntimeError(f'the solver processes cannot be restarted: {self._pool.failed}')
+                for pending, spec, _, values in self._take(processes - len(in_flight)):
+                    future = self._pool.submit(spec, pending.frame, values['debug_solve_delay_s'])
+                    in_flight.append((future, pending, spec, values))
                     future.add_done_callback(wake)
             while in_flight and in_flight[0][0].done():
-                future, pending, pipeline, values = in_flight.popleft()
+                future, pending, spec, values = in_flight.popleft()
                 try:
-                    self._publish_result(future.result(), pending, pipeline, values)
-                except concurrent.futures.process.BrokenProcessPool as error:
-                    self.get_logger().error(f'a solver process died ({error}); starting new ones')
-                    for other in in_flight:
-                        other[0].cancel()
-                    in_flight.clear()
-                    self._pool.restart()
+                    result = future.result()
+                except WorkerDied as error:
+                    self.get_logger().error(f'{error}; its frame is answered with ERROR, a new process starts')
+                    self._fail_frame(pending, f'{error} while solving this frame', spec, values)
+                    continue
                 except Exception as error:   # keep serving; the next frame may be fine
-                    self.get_logger().error(f'frame failed: {type(error).__name__}: {error}',
-                                            throttle_duration_sec=values['log_throttle_s'])
+                    self._fail_frame(pending, f'frame failed: {type(error).__name__}: {error}', spec, values)
+                    continue
+                self._publish_result(result, pending, spec, values)
         for future, *_ in in_flight:
             future.cancel()
 
-    def _publish_result(self, result, pending: PendingFrame, pipeline: EstimationPipeline, values):
-        stamp_ns = pending.stamp_ns
+    def _fail_frame(self, pending: PendingFrame, reason: str, spec: PipelineSpec, values):
+        """Answer a frame that has no estimate: every detection ERROR with ``reason`` (or one
+        frame-level ERROR status when it has none), empty poses and coefficients."""
+        frame = pending.frame
+        self.get_logger().error(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
+        result = FrameResult(frame.stamp_ns, frame.frame_id,
+                             [DetectionResult(index=d.index, category=d.category, solver=spec.config.solver,
+                                              error=reason) for d in frame.detections])
+        try:
+            self._publish_messages(result, pending, spec, values)
+            if not frame.detections:
+                self._publish(self._certificates, estimate_messages.failed_frame_message(
+                    reason, pending.stamp_ns, frame.frame_id, self._name_prefix))
+        finally:
+            with self._health.lock:
+                self._health.in_flight -= 1
+                self._health.failed += 1
+                self._health.detections['error'] += len(frame.detections)
+
+    def _publish_result(self, result, pending: PendingFrame, spec: PipelineSpec, values):
         errors = [r for r in result.results if not r.ok]
         if errors:
             self.get_logger().warning(f'{len(errors)} of {len(result.results)} detections rejected; first: '
                                       f'detection {errors[0].index}: {errors[0].error}',
                                       throttle_duration_sec=values['log_throttle_s'])
-        num_coefficients = max(model.shapes.shape[0] for model in pipeline.models.values())
+        try:
+            self._publish_messages(result, pending, spec, values)
+        finally:
+            latency_ms = (time.monotonic() - pending.received) * 1e3
+            with self._health.lock:
+                self._health.in_flight -= 1
+                self._health.processed += 1
+                self._health.latency_ms.append(latency_ms)
+                self._health.process_ms.append(result.process_ms)
+                for detection in result.results:
+                    self._health.detections[LEVEL_NAMES[estimate_messages.level_of(detection)]] += 1
+
+    def _publish_messages(self, result, pending: PendingFrame, spec: PipelineSpec, values):
+        stamp_ns = pending.stamp_ns
+        num_coefficients = max(model.shapes.shape[0] for model in spec.models.values())
         self._publish(self._poses, estimate_messages.poses_message(result, stamp_ns))
         self._publish(self._coefficients, estimate_messages.coefficients_message(result, num_coefficients))
         self._publish(self._certificates, estimate_messages.certificates_message(result, stamp_ns, self._name_prefix))
         self._publish(self._estimates, typed_messages.estimates_message(result, stamp_ns,
                                                                         values['coefficient_output']))
         if values['publish_markers']:
-            edges = {category: model.edges for category, model in pipeline.models.items()}
+            edges = {category: model.edges for category, model in spec.models.items()}
             self._publish(self._markers, estimate_messages.markers_message(result, stamp_ns, edges,
                                                                            values['marker_scale']))
-        latency_ms = (time.monotonic() - pending.received) * 1e3
-        with self._health.lock:
-            self._health.processed += 1
-            self._health.latency_ms.append(latency_ms)
-            self._health.process_ms.append(result.process_ms)
-            for detection in result.results:
-                self._health.detections[LEVEL_NAMES[estimate_messages.level_of(detection)]] += 1
 
     def _publish(self, publisher, message):
         with self._publish_lock:
@@ -400,31 +581,67 @@ class ShapeEstimatorNode(Node):
 
     # ------------------------------------------------------------------ health
     def _publish_health(self):
-        values, dropped_now = self._health.report()
         with self._lock:
+            values, dropped_now, failed_now = self._health.report(len(self._frames))
             values['queue_length'] = len(self._frames)
             values['queue_depth'] = self._frames.maxlen
-            config = self._pipeline.config
+            config = self._active.config
+            rebuilding, apply_error = bool(self._pending), self._apply_error
         values['solver'] = config.solver
         values['metric'] = config.intrinsics is not None
-        level = estimate_messages.WARN if dropped_now else estimate_messages.OK
+        values['parameters_pending'] = rebuilding
+        if self._use_camera_info:
+            values['camera_info_received'] = self._camera_intrinsics is not None
+        values['blas_threads_node'] = max(self._blas_node.values(), default=0)
+        problems, level = [], estimate_messages.OK
+        if self._pool is not None:
+            restarts, restarts_now = self._pool.restarts, self._pool.restarts - self._restarts_reported
+            self._restarts_reported = restarts
+            values['solver_processes_alive'] = self._pool.alive()
+            values['solver_restarts'] = restarts
+            workers = [max(counts.values(), default=0) for counts in self._pool.blas_threads()]
+            values['blas_threads_workers'] = max(workers, default=0)
+            if restarts_now:
+                problems.append(f'{restarts_now} solver process(es) died and were restarted '
+                                f'(last: {self._pool.last_restart})')
+                level = estimate_messages.WARN
+        if dropped_now:
+            level = estimate_messages.WARN
+        if self._use_camera_info and config.intrinsics is None:
+            problems.append('waiting for camera_info: frames are not estimated until one is received')
+            level = estimate_messages.WARN
+        if failed_now:
+            problems.append(f'{failed_now} frame(s) failed since the last report')
+            level = estimate_messages.ERROR
+        if apply_error:
+            problems.append(apply_error)
+            level = estimate_messages.ERROR
         message = (f'{values["processed_rate_hz"]:.1f} frames/s processed of {values["input_rate_hz"]:.1f} received; '
                    f'{dropped_now} dropped since the last report')
+        if problems:
+            message += '; ' + '; '.join(problems)
         self._publish(self._diagnostics, estimate_messages.health_message(
             f'{self._name_prefix}: health', level, message, values, self.get_clock().now().nanoseconds,
             hardware_id=NODE_NAME))
 
     # ------------------------------------------------------------------ shutdown
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """Stop the worker (it finishes the solve in progress) and wait for it."""
+    def stop(self, timeout_s: float = STOP_JOIN_S) -> None:
+        """Stop at once: the solver processes are killed and a solve in progress in this process
+        is not waited for (the worker thread is a daemon and publishes nothing once stopped)."""
         self._stop.set()
         with self._lock:
             self._lock.notify_all()
-        if self._worker.is_alive():
-            self._worker.join(timeout_s)
         if self._pool is not None:
             self._pool.shutdown()
-            self._pool = None
+        if self._builder is not None:
+            self._builder.shutdown(wait=False, cancel_futures=True)
+        if self._worker.is_alive():
+            self._worker.join(timeout_s)
+
+    @property
+    def fatal(self) -> str:
+        """Why the node gave up ('' when it did not)."""
+        return self._fatal
 
     def destroy_node(self):
         self.stop()
@@ -433,8 +650,9 @@ class ShapeEstimatorNode(Node):
 
 def main(args=None) -> int:
     """Entry point: ``shape_estimator_node --ros-args --params-file FILE [-p name:=value ...]``.
-    SIGINT and SIGTERM (rclpy's signal handlers) end the spin; the worker is joined, the node
-    destroyed and rclpy shut down. Returns 1 when the configuration is invalid."""
+    SIGINT and SIGTERM (rclpy's signal handlers) end the spin; the solver processes are killed
+    (a solve in progress is not waited for), the node destroyed and rclpy shut down. Returns 1
+    when the configuration is invalid or the node gave up (its worker thread failed)."""
     rclpy.init(args=args)
     node = None
     status = 0
@@ -447,11 +665,18 @@ def main(args=None) -> int:
         rclpy.logging.get_logger(NODE_NAME).fatal(f'cannot start: {error}')
         status = 1
     finally:
+        busy = False
         if node is not None:
+            status = 1 if node.fatal else status
             node.destroy_node()
+            busy = node._worker.is_alive()
             # The node's rosout publisher is gone with its context: log to the console only.
-            rclpy.logging.get_logger(f'{NODE_NAME}.main').info('worker joined, node destroyed, shutting down')
+            rclpy.logging.get_logger(f'{NODE_NAME}.main').info('worker stopped, node destroyed, shutting down')
         rclpy.try_shutdown()
+    if busy:   # a solve in this process is still running: do not wait for it
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
     return status
 
 

@@ -9,6 +9,9 @@
   from the source tree) and stops it with SIGINT, then SIGTERM, then SIGKILL.
 - :class:`TestPeer` is the test's own ROS participant: a node in a private context spun in a
   background thread, with :class:`Collector` subscriptions and service calls.
+- :class:`Estimator`: a node process with the peer's publisher on its input and subscribers on
+  its outputs; :func:`toy_model` the small exemplar model the node tests use;
+  :func:`descendants` and :func:`worker_pids` find the node's child processes.
 """
 from __future__ import annotations
 
@@ -81,10 +84,13 @@ class NodeProcess:
     """
 
     def __init__(self, parameters: dict | None = None, module: str = 'shape_estimator.node',
-                 params_file: Path | None = DEFAULT_PARAMS, remaps=(), extra_args=(), directory=None):
+                 params_file: Path | None = DEFAULT_PARAMS, remaps=(), extra_args=(), directory=None,
+                 command=None, unset_environment=()):
         self._directory = tempfile.TemporaryDirectory(prefix='shape_estimator_node_', dir=directory)
         self.log_path = Path(self._directory.name) / 'node.log'
-        args = [sys.executable, '-m', module, '--ros-args']
+        self._unset = tuple(unset_environment)
+        # ``command``: e.g. [<venv>/bin/shape_estimator_node], the installed entry point.
+        args = (list(command) if command else [sys.executable, '-m', module]) + ['--ros-args']
         if params_file is not None:
             args += ['--params-file', str(params_file)]
         if parameters:
@@ -96,7 +102,10 @@ class NodeProcess:
 
     def start(self) -> 'NodeProcess':
         self._log_file = open(self.log_path, 'wb')
-        self.process = subprocess.Popen(self.args, env=node_environment(), cwd=self._directory.name,
+        env = node_environment()
+        for name in self._unset:
+            env.pop(name, None)
+        self.process = subprocess.Popen(self.args, env=env, cwd=self._directory.name,
                                         stdout=self._log_file, stderr=subprocess.STDOUT)
         return self
 
@@ -134,6 +143,52 @@ class NodeProcess:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie waiting to be reaped)."""
+    try:
+        state = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ('Z', 'X')
+
+
+def children(pid: int) -> list[int]:
+    found = []
+    for task in Path(f'/proc/{pid}/task').glob('*'):
+        try:
+            found += [int(child) for child in (task / 'children').read_text().split()]
+        except OSError:
+            pass
+    return found
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children, their children, ...)."""
+    found, todo = [], [pid]
+    while todo:
+        for child in children(todo.pop()):
+            if child not in found:
+                found.append(child)
+                todo.append(child)
+    return found
+
+
+def alive(pids) -> list[int]:
+    return [pid for pid in pids if _alive(pid)]
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
+    except OSError:
+        return ''
+
+
+def worker_pids(pid: int) -> list[int]:
+    """The node's solver processes (multiprocessing 'spawn' children, not the resource tracker)."""
+    return [child for child in children(pid) if 'spawn_main' in cmdline(child) and _alive(child)]
 
 
 def rss_bytes(pid: int) -> int:
@@ -265,3 +320,79 @@ class TestPeer:
         self._thread.join(5.0)
         self.node.destroy_node()
         self._rclpy.try_shutdown(context=self.context)
+
+
+# ------------------------------------------------------------------ a node under test
+TIMEOUT_S = 60.0
+
+
+def toy_model(seed, num_shapes=3, num_points=12, name='toy'):
+    """Exemplar shapes of about 2 m extent; K = 3 keeps Shape# well under a second."""
+    import numpy as np
+
+    from shape_estimator.models import BasisModel
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(-1.0, 1.0, size=(num_points, 3))
+    shapes = base[None] + 0.3 * rng.normal(size=(num_shapes, num_points, 3))
+    return BasisModel(name=name, units='m', keypoint_names=tuple(f'k{i}' for i in range(num_points)),
+                      shapes=shapes, edges=((0, 1), (1, 2), (2, 3)))
+
+
+class Estimator:
+    """A node process with the test's publisher on its input and subscribers on its outputs
+    (and on /diagnostics with ``health=True``)."""
+
+    def __init__(self, peer, name, input_class, parameters, health=False, camera_info_qos=10, **process_options):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray
+        from sensor_msgs.msg import CameraInfo
+        from std_msgs.msg import Float64MultiArray
+        from visualization_msgs.msg import MarkerArray
+        self.name, self.peer = name, peer
+        parameters = dict(parameters)
+        parameters.setdefault('input_qos', 'reliable')
+        self.process = NodeProcess(parameters,
+                                   remaps=[('__node', name), ('keypoints', f'/{name}/keypoints'),
+                                           ('camera_info', f'/{name}/camera_info')], **process_options).start()
+        self.poses = peer.subscribe(PoseArray, f'/{name}/poses')
+        self.coefficients = peer.subscribe(Float64MultiArray, f'/{name}/coefficients')
+        self.certificates = peer.subscribe(DiagnosticArray, f'/{name}/certificates')
+        self.markers = peer.subscribe(MarkerArray, f'/{name}/markers')
+        self.health = peer.subscribe(DiagnosticArray, '/diagnostics') if health else None
+        self.input = peer.publisher(input_class, f'/{name}/keypoints')
+        self.camera_info = peer.publisher(CameraInfo, f'/{name}/camera_info', camera_info_qos)
+        try:
+            peer.wait_for_subscribers(self.input, timeout_s=TIMEOUT_S)
+            for topic in ('poses', 'coefficients', 'certificates', 'markers'):
+                peer.wait_for_publishers(f'/{name}/{topic}', timeout_s=TIMEOUT_S)
+            # Our subscriptions must be matched by the node's publishers too.
+            time.sleep(0.5)
+        except TimeoutError:
+            self.process.close()
+            raise AssertionError(f'node {name} did not come up; its log:\n{self.process.log()}')
+
+    def send(self, message, estimated=True):
+        """Publish one message and return its answer: (certificates, poses, coefficients, markers);
+        the last three are None when the message was rejected as a whole (not ``estimated``)."""
+        counts = [len(c) for c in (self.certificates, self.poses, self.coefficients, self.markers)]
+        self.input.publish(message)
+        try:
+            certificates = self.certificates.wait_for(counts[0] + 1, TIMEOUT_S)[counts[0]]
+            if not estimated:
+                return certificates, None, None, None
+            return (certificates, self.poses.wait_for(counts[1] + 1, TIMEOUT_S)[counts[1]],
+                    self.coefficients.wait_for(counts[2] + 1, TIMEOUT_S)[counts[2]],
+                    self.markers.wait_for(counts[3] + 1, TIMEOUT_S)[counts[3]])
+        except TimeoutError as error:
+            raise AssertionError(f'{error}; node log:\n{self.process.log()}') from None
+
+    def set(self, atomically=False, **values):
+        return self.peer.set_parameters(f'/{self.name}', atomically=atomically, **values)
+
+    def get(self, *names):
+        return self.peer.get_parameters(f'/{self.name}', *names)
+
+    def health_reports(self) -> list:
+        """The node's health statuses received so far on /diagnostics, oldest first."""
+        return [status for message in list(self.health.messages) for status in message.status
+                if status.name == f'/{self.name}: health']

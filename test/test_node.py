@@ -1,8 +1,6 @@
 """Integration: the node as its own process, real DDS on loopback, a test publisher and
 subscribers. Ground truth from shape_estimator.synth; each input type; OK / WARN / ERROR;
 parameter changes through the parameter service; malformed messages; clean shutdown."""
-import math
-import os
 import signal
 import time
 
@@ -18,25 +16,16 @@ from visualization_msgs.msg import Marker, MarkerArray
 from msg_adapters.camera_info import camera_info_from_intrinsics
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import float32_multi_array_from_frame, point_cloud2_from_frame, polygon_stamped_from_frame
-from ros_testing import REPO_ROOT, NodeProcess, TestPeer, wait_until
+from ros_testing import (REPO_ROOT, TIMEOUT_S, Estimator, NodeProcess, TestPeer, alive, children, cmdline, descendants,
+                         toy_model, wait_until)
 from shape_estimator.detections import Detection, Frame
-from shape_estimator.models import BasisModel, load_model, save_model
+from shape_estimator.models import load_model, save_model
 from shape_estimator.rotations import rotation_angle_deg
 from shape_estimator.synth import SceneConfig, generate_scene
 
 pytestmark = pytest.mark.ros
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
-TIMEOUT_S = 60.0
 CAR = load_model(REPO_ROOT / 'config' / 'models' / 'car.yaml')
-
-
-def toy_model(seed, num_shapes=3, num_points=12, name='toy'):
-    """Exemplar shapes of about 2 m extent; K = 3 keeps Shape# well under a second."""
-    rng = np.random.default_rng(seed)
-    base = rng.uniform(-1.0, 1.0, size=(num_points, 3))
-    shapes = base[None] + 0.3 * rng.normal(size=(num_shapes, num_points, 3))
-    return BasisModel(name=name, units='m', keypoint_names=tuple(f'k{i}' for i in range(num_points)),
-                      shapes=shapes, edges=((0, 1), (1, 2), (2, 3)))
 
 
 TOY = toy_model(0)
@@ -58,52 +47,6 @@ def peer():
     participant = TestPeer('test_node_peer')
     yield participant
     participant.close()
-
-
-class Estimator:
-    """A node process with the test's publisher on its input and subscribers on its outputs."""
-
-    def __init__(self, peer, name, input_class, parameters):
-        self.name, self.peer = name, peer
-        self.process = NodeProcess(dict(input_qos='reliable', **parameters),
-                                   remaps=[('__node', name), ('keypoints', f'/{name}/keypoints'),
-                                           ('camera_info', f'/{name}/camera_info')]).start()
-        self.poses = peer.subscribe(PoseArray, f'/{name}/poses')
-        self.coefficients = peer.subscribe(Float64MultiArray, f'/{name}/coefficients')
-        self.certificates = peer.subscribe(DiagnosticArray, f'/{name}/certificates')
-        self.markers = peer.subscribe(MarkerArray, f'/{name}/markers')
-        self.input = peer.publisher(input_class, f'/{name}/keypoints')
-        self.camera_info = peer.publisher(CameraInfo, f'/{name}/camera_info')
-        try:
-            peer.wait_for_subscribers(self.input, timeout_s=TIMEOUT_S)
-            for topic in ('poses', 'coefficients', 'certificates', 'markers'):
-                peer.wait_for_publishers(f'/{name}/{topic}', timeout_s=TIMEOUT_S)
-            # Our subscriptions must be matched by the node's publishers too.
-            time.sleep(0.5)
-        except TimeoutError:
-            self.process.close()
-            raise AssertionError(f'node {name} did not come up; its log:\n{self.process.log()}')
-
-    def send(self, message, estimated=True):
-        """Publish one message and return its answer: (certificates, poses, coefficients, markers);
-        the last three are None when the message was rejected as a whole (not ``estimated``)."""
-        counts = [len(c) for c in (self.certificates, self.poses, self.coefficients, self.markers)]
-        self.input.publish(message)
-        try:
-            certificates = self.certificates.wait_for(counts[0] + 1, TIMEOUT_S)[counts[0]]
-            if not estimated:
-                return certificates, None, None, None
-            return (certificates, self.poses.wait_for(counts[1] + 1, TIMEOUT_S)[counts[1]],
-                    self.coefficients.wait_for(counts[2] + 1, TIMEOUT_S)[counts[2]],
-                    self.markers.wait_for(counts[3] + 1, TIMEOUT_S)[counts[3]])
-        except TimeoutError as error:
-            raise AssertionError(f'{error}; node log:\n{self.process.log()}') from None
-
-    def set(self, atomically=False, **values):
-        return self.peer.set_parameters(f'/{self.name}', atomically=atomically, **values)
-
-    def get(self, *names):
-        return self.peer.get_parameters(f'/{self.name}', *names)
 
 
 def weak_scene(model, seed, **overrides):
@@ -140,7 +83,18 @@ def assert_node_stops_cleanly(estimator, sig):
     code = estimator.process.stop(sig, timeout_s=20.0)
     log = estimator.process.log()
     assert code == 0, log
-    assert 'worker joined, node destroyed, shutting down' in log and 'Traceback' not in log, log
+    assert 'worker stopped, node destroyed, shutting down' in log and 'Traceback' not in log, log
+
+
+def send_until(estimator, message, applied, timeout_s=TIMEOUT_S):
+    """Send ``message`` until its answer satisfies ``applied`` (a parameter change applies once
+    the solvers are rebuilt, off the executor: a few ms, about a second for a new relaxation)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        answer = estimator.send(message)
+        if applied(answer) or time.monotonic() > deadline:
+            return answer
+        time.sleep(0.1)
 
 
 # ------------------------------------------------------------------ Float32MultiArray, default solver
@@ -169,9 +123,9 @@ def test_float32_clean_frames_match_the_truth_and_are_certified(float_node):
     # No header in the input: the node's clock at reception.
     stamp_ns = poses.header.stamp.sec * 10 ** 9 + poses.header.stamp.nanosec
     assert before_ns - 1e9 < stamp_ns < time.time_ns() and poses.header == certificates.header == markers.markers[1].header
-    # layout [detections, K] with K = the largest loaded model (car, 12): toy rows padded with NaN.
+    # layout [detections, K] with K = the largest loaded model (car, 12): toy rows padded with 0.
     assert [(d.label, d.size) for d in coefficients.layout.dim] == [('detections', 2), ('coefficients', CAR.num_shapes)]
-    assert np.all(np.isnan(coefficient_rows(coefficients)[:, TOY.num_shapes:]))
+    assert np.all(coefficient_rows(coefficients)[:, TOY.num_shapes:] == 0)
     spheres = [m for m in markers.markers if m.type == Marker.SPHERE_LIST]
     assert [len(m.points) for m in spheres] == [TOY.num_keypoints] * 2
 
@@ -209,31 +163,35 @@ def test_float32_malformed_messages_get_errors_and_the_node_keeps_serving(float_
         certificates, poses, coefficients, _ = float_node.send(float32_multi_array_from_frame(Frame(None, '', [bad])))
         assert [s.level for s in certificates.status] == [ERROR], name
         assert words in certificates.status[0].message, (name, certificates.status[0].message)
-        assert math.isnan(poses.poses[0].position.x) and np.all(np.isnan(coefficient_rows(coefficients)))
+        assert len(poses.poses) == 0 and coefficient_rows(coefficients).shape == (0, CAR.num_shapes)
     # A frame mixing good and bad detections keeps the order; the good ones are still estimated.
     other = weak_scene(TOY, 13)
     mixed = Frame(None, '', [detection(scene, 'toy', 0), Detection.create('toy', all_nan.keypoints, all_nan.scores, 1),
                              detection(other, 'toy', 2)])
     certificates, poses, coefficients, _ = float_node.send(float32_multi_array_from_frame(mixed))
     assert [s.level for s in certificates.status] == [OK, ERROR, OK]
+    # Poses and coefficient rows of the estimated detections only; pose_index names the slot.
+    assert [status_values(s).get('pose_index') for s in certificates.status] == ['0', None, '1']
     assert_matches_weak_truth(poses, coefficients, 0, scene)
-    assert_matches_weak_truth(poses, coefficients, 2, other)
-    assert math.isnan(poses.poses[1].position.x)
+    assert_matches_weak_truth(poses, coefficients, 1, other)
+    assert len(poses.poses) == 2
     assert float_node.process.running()
 
 
 def test_parameter_changes_take_effect_and_bad_ones_are_refused(float_node, model_files):
     scene = weak_scene(TOY, 14)
     message = float32_multi_array_from_frame(Frame(None, '', [detection(scene, 'toy')]))
-    # WARN: estimated but not certified (a gap tolerance no solver meets), from the next frame.
-    assert [r.successful for r in float_node.set(gap_tolerance=1e-12)] == [True]
-    certificates, poses, coefficients, _ = float_node.send(message)
+    # WARN: estimated but not certified (Shape*, whose status is its certificate, with a gap
+    # tolerance no solver meets), once the solvers are rebuilt.
+    assert [r.successful for r in float_node.set(solver='shape_star', gap_tolerance=1e-12)] == [True, True]
+    certificates, poses, coefficients, _ = send_until(float_node, message, lambda a: a[0].status[0].level == WARN)
     assert [s.level for s in certificates.status] == [WARN]
     assert 'exceeds' in certificates.status[0].message and status_values(certificates.status[0])['certified'] == 'false'
     assert_matches_weak_truth(poses, coefficients, 0, scene)
     # A local solver: WARN, and the certificate says so.
     assert [r.successful for r in float_node.set(solver='altern', gap_tolerance=1e-3)] == [True, True]
-    certificates, *_ = float_node.send(message)
+    certificates, *_ = send_until(float_node, message,
+                                  lambda a: status_values(a[0].status[0])['solver'] == 'altern')
     assert status_values(certificates.status[0])['solver'] == 'altern' and certificates.status[0].level == WARN
     refused = {
         'solver': ('magic', 'unknown solver'),
@@ -242,10 +200,14 @@ def test_parameter_changes_take_effect_and_bad_ones_are_refused(float_node, mode
         'default_category': ('truck', "'truck' is not in categories"),
         'model_files': ([model_files['broken'], model_files['car']], 'broken.yaml'),
         'categories': (['toy'], '2 files for 1 categories'),
+        'alpha': (1.0, 'alpha'),                           # with bnb_l1 (set atomically below)
         'input_type': ('point_cloud2', ''),                # read-only
     }
     for name, (value, words) in refused.items():
-        result, = float_node.set(**{name: value})
+        if name == 'alpha':
+            result, = float_node.set(atomically=True, solver='bnb_l1', alpha=value)
+        else:
+            result, = float_node.set(**{name: value})
         assert not result.successful, name
         assert words in result.reason, (name, result.reason)
     assert float_node.get('solver', 'noise_bound', 'input_type') == {'solver': 'altern', 'noise_bound': 3.0,
@@ -256,8 +218,9 @@ def test_parameter_changes_take_effect_and_bad_ones_are_refused(float_node, mode
                              default_category='toy4', solver='shape_sharp')
     assert result.successful, result.reason
     scene4 = weak_scene(TOY4, 15)
-    certificates, poses, coefficients, _ = float_node.send(
-        float32_multi_array_from_frame(Frame(None, '', [detection(scene4, 'toy4')])))
+    certificates, poses, coefficients, _ = send_until(
+        float_node, float32_multi_array_from_frame(Frame(None, '', [detection(scene4, 'toy4')])),
+        lambda a: a[0].status[0].level == OK)
     assert certificates.status[0].level == OK and certificates.status[0].hardware_id == 'toy4'
     assert_matches_weak_truth(poses, coefficients, 0, scene4)
     result, = float_node.set(atomically=True, categories=['toy', 'car'],
@@ -298,15 +261,15 @@ def test_point_cloud2_metric_poses_header_and_unknown_category(cloud_node):
     assert 'category index 5 is not in categories (2 entries: car, toy)' in certificates.status[1].message
     assert (poses.header.stamp.sec, poses.header.stamp.nanosec) == (1_234_567_890, 123)
     assert poses.header.frame_id == certificates.header.frame_id == 'camera_optical_frame'
-    for row, scene in ((0, scenes[0]), (2, scenes[1])):
-        position, quaternion = pose_of(poses, row)
+    for slot, (row, scene) in enumerate(((0, scenes[0]), (2, scenes[1]))):
+        position, quaternion = pose_of(poses, slot)
         assert np.linalg.norm(position - scene.truth.position) < 0.03 * config.depth
         assert rotation_angle_deg(Rotation.from_quat(quaternion).as_matrix(), scene.truth.rotation) < 2.0
         values = status_values(certificates.status[row])
         assert values['metric'] == 'true' and values['perspective_refined'] == 'true'
         assert float(values['depth']) == pytest.approx(scene.truth.position[2], rel=0.03)
-        np.testing.assert_allclose(np.nansum(coefficient_rows(coefficients)[row]), 1.0, atol=1e-9)
-    assert math.isnan(poses.poses[1].position.z)
+        np.testing.assert_allclose(np.sum(coefficient_rows(coefficients)[slot]), 1.0, atol=1e-9)
+    assert len(poses.poses) == 2 and 'pose_index' not in status_values(certificates.status[1])
 
 
 def test_point_cloud2_car_detection_with_a_local_solver(cloud_node):
@@ -314,8 +277,9 @@ def test_point_cloud2_car_detection_with_a_local_solver(cloud_node):
     assert [r.successful for r in cloud_node.set(solver='altern')] == [True]
     config = SceneConfig(camera='perspective', depth=30.0, fx=900.0, fy=900.0, rotation='road')
     scene = generate_scene(CAR, config, 22)
-    certificates, poses, coefficients, markers = cloud_node.send(
-        point_cloud2_from_frame(Frame(5, 'cam', [detection(scene, 'car')]), ['car', 'toy']))
+    certificates, poses, coefficients, markers = send_until(
+        cloud_node, point_cloud2_from_frame(Frame(5, 'cam', [detection(scene, 'car')]), ['car', 'toy']),
+        lambda a: status_values(a[0].status[0])['solver'] == 'altern')
     assert certificates.status[0].level == WARN, certificates.status[0].message
     position, quaternion = pose_of(poses, 0)
     assert np.linalg.norm(position - scene.truth.position) < 0.05 * config.depth
@@ -335,12 +299,13 @@ def polygon_node(peer, model_files):
     estimator.process.close()
 
 
-def test_polygon_stamped_image_plane_then_metric_from_camera_info(polygon_node):
+def test_polygon_stamped_waits_for_camera_info_then_metric(polygon_node):
     weak = weak_scene(TOY, 30)
     certificates, poses, coefficients, _ = polygon_node.send(polygon_stamped_from_frame(
         Frame(77, 'cam', [detection(weak, 'toy')])))
-    assert certificates.status[0].level == OK and status_values(certificates.status[0])['metric'] == 'false'
-    assert_matches_weak_truth(poses, coefficients, 0, weak)
+    # No CameraInfo yet: no pose in pixels published as if it were metric.
+    assert certificates.status[0].level == ERROR and 'no CameraInfo' in certificates.status[0].message
+    assert len(poses.poses) == 0
     config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=820.0, cx=300.0, cy=250.0)
     polygon_node.camera_info.publish(camera_info_from_intrinsics(config.intrinsics, 1280, 720, 'cam'))
     scene = generate_scene(TOY, config, 31)
@@ -363,11 +328,6 @@ def test_polygon_stamped_image_plane_then_metric_from_camera_info(polygon_node):
 
 
 # ------------------------------------------------------------------ solver processes
-def _children(pid: int) -> list[int]:
-    with open(f'/proc/{pid}/task/{pid}/children') as handle:
-        return [int(child) for child in handle.read().split()]
-
-
 @pytest.fixture(scope='module')
 def process_node(peer, model_files):
     estimator = Estimator(peer, 'estimator_processes', PolygonStamped, dict(
@@ -378,7 +338,7 @@ def process_node(peer, model_files):
 
 
 def test_solver_processes_answer_a_burst_in_order_and_take_parameter_changes(process_node):
-    assert len(_children(process_node.process.pid)) >= 2     # the workers (the spawn helper may add one)
+    assert len(children(process_node.process.pid)) >= 2     # the workers (the spawn helper may add one)
     scenes = [weak_scene(TOY, 40 + i) for i in range(6)]
     before = len(process_node.certificates)
     for stamp, scene in enumerate(scenes, start=1):   # a burst: both workers busy, frames queued
@@ -395,19 +355,19 @@ def test_solver_processes_answer_a_burst_in_order_and_take_parameter_changes(pro
         assert status_values(certificate.status[0])['certified'] == 'true'
         assert_matches_weak_truth(pose, coefficient, 0, scene)
     # A parameter change reaches the workers from the next frame.
-    assert [r.successful for r in process_node.set(gap_tolerance=1e-12)] == [True]
-    certificates, poses, coefficients, _ = process_node.send(
-        polygon_stamped_from_frame(Frame(7 * 10 ** 9, 'cam', [detection(scenes[0], 'toy')])))
+    assert [r.successful for r in process_node.set(solver='shape_star', gap_tolerance=1e-12)] == [True, True]
+    certificates, poses, coefficients, _ = send_until(
+        process_node, polygon_stamped_from_frame(Frame(7 * 10 ** 9, 'cam', [detection(scenes[0], 'toy')])),
+        lambda a: a[0].status[0].level == WARN)
     assert certificates.status[0].level == WARN and 'exceeds' in certificates.status[0].message
     assert_matches_weak_truth(poses, coefficients, 0, scenes[0])
 
 
 def test_solver_processes_stop_with_the_node(process_node):
-    children = _children(process_node.process.pid)
+    below = descendants(process_node.process.pid)
     assert_node_stops_cleanly(process_node, signal.SIGINT)
     # the workers and multiprocessing's resource tracker exit with the node (give them a moment)
-    assert wait_until(lambda: not [child for child in children if os.path.exists(f'/proc/{child}')], 10.0), \
-        [open(f'/proc/{child}/cmdline').read() for child in children if os.path.exists(f'/proc/{child}')]
+    assert wait_until(lambda: not alive(below), 10.0), [cmdline(pid) for pid in alive(below)]
 
 
 # ------------------------------------------------------------------ start-up errors

@@ -1,0 +1,175 @@
+"""What the node publishes, driven over loopback DDS (issue 15, defects 4 to 7): no NaN in any
+per-frame message when one detection is rejected (RViz drops a message with a NaN), the
+correspondence of poses to detections, frame ids, coefficients that can be matched to their
+frame, and the CameraInfo: latched publishers are received, and without one no pose in pixels
+is published as if it were metric."""
+import math
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PolygonStamped
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo
+from std_msgs.msg import Float32MultiArray
+
+from msg_adapters.camera_info import camera_info_from_intrinsics
+from msg_adapters.estimates import status_values
+from msg_adapters.keypoints import float32_multi_array_from_frame, polygon_stamped_from_frame
+from ros_testing import TIMEOUT_S, Estimator, TestPeer, toy_model, wait_until
+from shape_estimator.detections import Detection, Frame
+from shape_estimator.models import save_model
+from shape_estimator.synth import SceneConfig, generate_scene
+
+pytestmark = pytest.mark.ros
+OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+TOY = toy_model(0)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+@pytest.fixture(scope='module')
+def toy_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp('models') / 'toy.yaml'
+    save_model(TOY, path)
+    return str(path)
+
+
+@pytest.fixture(scope='module')
+def peer():
+    participant = TestPeer('test_node_outputs_peer')
+    yield participant
+    participant.close()
+
+
+def toy_parameters(toy_file, **overrides):
+    return dict(categories=['toy'], model_files=[toy_file], default_category='toy', noise_bound=3.0,
+                solver_processes=0, **overrides)
+
+
+def good(seed, index):
+    scene = generate_scene(TOY, SceneConfig(camera='weak'), seed)
+    return Detection.create('toy', scene.keypoints, scene.weights, index)
+
+
+def rejected(index):
+    return Detection.create('toy', np.full((TOY.num_keypoints, 2), np.nan), np.ones(TOY.num_keypoints), index)
+
+
+def floats_in(message, path='') -> list:
+    """(path, value) of every float field of a ROS message, recursively (arrays included)."""
+    found = []
+    if isinstance(message, float):
+        return [(path, message)]
+    if isinstance(message, (list, tuple, np.ndarray)) or type(message).__name__ == 'array':
+        for i, item in enumerate(message):
+            found += floats_in(item, f'{path}[{i}]')
+        return found
+    if hasattr(message, 'get_fields_and_field_types'):
+        for name in message.get_fields_and_field_types():
+            found += floats_in(getattr(message, name), f'{path}.{name}')
+    return found
+
+
+def assert_no_nan(message, what):
+    bad = [(path, value) for path, value in floats_in(message) if not math.isfinite(value)]
+    assert not bad, f'{what}: {bad[:5]}'
+    for status in getattr(message, 'status', []):
+        text = [(kv.key, kv.value) for kv in status.values if kv.value in ('nan', '-nan')]
+        assert not text, f'{what}: {status.name}: {text}'
+
+
+@pytest.fixture(scope='module')
+def float_node(peer, toy_file):
+    estimator = Estimator(peer, 'outputs_float', Float32MultiArray, toy_parameters(toy_file, frame_id='cam_param'))
+    yield estimator
+    estimator.process.close()
+
+
+def test_a_rejected_detection_puts_no_nan_in_any_message(float_node):
+    frame = Frame(None, '', [good(1, 0), rejected(1), good(2, 2)])
+    certificates, poses, coefficients, markers = float_node.send(float32_multi_array_from_frame(frame))
+    assert [s.level for s in certificates.status] == [OK, ERROR, OK]
+    for message, what in ((certificates, 'certificates'), (poses, 'poses'), (coefficients, 'coefficients'),
+                          (markers, 'markers')):
+        assert_no_nan(message, what)
+    # Only estimated detections have a pose (and a coefficient row); each estimated status
+    # names its slot, a rejected one has none.
+    assert len(poses.poses) == 2 and [d.size for d in coefficients.layout.dim] == [2, TOY.num_shapes]
+    slots = [status_values(s).get('pose_index') for s in certificates.status]
+    assert slots == ['0', None, '1'], slots
+    assert [status_values(s)['index'] for s in certificates.status] == ['0', '1', '2']
+
+
+def test_header_less_input_gets_the_frame_id_parameter_and_coefficients_carry_a_stamp(float_node):
+    frame = Frame(None, '', [good(3, 0), good(4, 1)])
+    certificates, poses, coefficients, markers = float_node.send(float32_multi_array_from_frame(frame))
+    assert poses.header.frame_id == certificates.header.frame_id == 'cam_param'
+    assert all(m.header.frame_id == 'cam_param' for m in markers.markers)
+    # The coefficients of each detection, with the frame's header (the certificates'), equal
+    # the rows of the header-less ~/coefficients message.
+    rows = np.array(coefficients.data).reshape(2, -1)
+    for row, status in zip(rows, certificates.status):
+        values = status_values(status)
+        np.testing.assert_allclose([float(c) for c in values['coefficients'].split()], row, rtol=1e-12)
+    assert (poses.header.stamp.sec, poses.header.stamp.nanosec) == (certificates.header.stamp.sec,
+                                                                     certificates.header.stamp.nanosec)
+
+
+def test_frame_id_comes_from_the_latched_camera_info(peer, toy_file):
+    """A CameraInfo published reliable + transient-local before the node starts is received;
+    its frame id and intrinsics are used; then a sensor-data publisher updates it."""
+    name = 'outputs_latched'
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=820.0, cx=300.0, cy=250.0)
+    latched = peer.publisher(CameraInfo, f'/{name}/camera_info', LATCHED)
+    latched.publish(camera_info_from_intrinsics(config.intrinsics, 1280, 720, 'camera_from_info'))
+    estimator = Estimator(peer, name, PolygonStamped, toy_parameters(
+        toy_file, input_type='polygon_stamped', use_camera_info=True, frame_id='cam_param'),
+        camera_info_qos=qos_profile_sensor_data)
+    try:
+        scene = generate_scene(TOY, config, 31)
+        detection = Detection.create('toy', scene.keypoints, scene.weights, 0)
+        # The input's own header frame id wins; an empty one falls back to the CameraInfo's.
+        certificates, poses, *_ = estimator.send(polygon_stamped_from_frame(Frame(5, '', [detection])))
+        assert status_values(certificates.status[0])['metric'] == 'true', certificates.status[0].message
+        assert poses.header.frame_id == 'camera_from_info'
+        assert np.linalg.norm(np.array([poses.poses[0].position.x, poses.poses[0].position.y,
+                                        poses.poses[0].position.z]) - scene.truth.position) < 0.03 * config.depth
+        certificates, poses, *_ = estimator.send(polygon_stamped_from_frame(Frame(6, 'own_frame', [detection])))
+        assert poses.header.frame_id == 'own_frame'
+        # A best-effort (sensor data) CameraInfo publisher is heard too.
+        estimator.camera_info.publish(camera_info_from_intrinsics(config.intrinsics, 1280, 720, 'camera_2'))
+        assert wait_until(lambda: estimator.send(polygon_stamped_from_frame(Frame(7, '', [detection])))[1]
+                          .header.frame_id == 'camera_2', TIMEOUT_S, 0.2)
+    finally:
+        estimator.process.close()
+        peer.node.destroy_publisher(latched)
+
+
+def test_without_camera_info_no_pose_is_published_as_metric(peer, toy_file):
+    estimator = Estimator(peer, 'outputs_no_info', PolygonStamped, toy_parameters(
+        toy_file, input_type='polygon_stamped', use_camera_info=True, diagnostics_period_s=0.5), health=True)
+    try:
+        scene = generate_scene(TOY, SceneConfig(camera='weak'), 40)
+        message = polygon_stamped_from_frame(Frame(9, 'cam', [Detection.create('toy', scene.keypoints,
+                                                                                scene.weights, 0)]))
+        certificates, poses, coefficients, markers = estimator.send(message)
+        assert [s.level for s in certificates.status] == [ERROR]
+        assert 'camera_info' in certificates.status[0].message, certificates.status[0].message
+        assert len(poses.poses) == 0 and len(coefficients.data) == 0
+        assert [m.action for m in markers.markers] == [markers.markers[0].DELETEALL]
+        assert wait_until(lambda: any('camera_info' in s.message and s.level >= WARN
+                                      for s in estimator.health_reports()), 5.0), \
+            [s.message for s in estimator.health_reports()]
+        values = status_values(estimator.health_reports()[-1])
+        assert values['metric'] == 'false' and values['camera_info_received'] == 'false'
+        # With a CameraInfo, metric poses.
+        config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=820.0, cx=300.0, cy=250.0)
+        estimator.camera_info.publish(camera_info_from_intrinsics(config.intrinsics, 1280, 720, 'cam'))
+        perspective = generate_scene(TOY, config, 41)
+        message = polygon_stamped_from_frame(Frame(10, 'cam', [Detection.create('toy', perspective.keypoints,
+                                                                                 perspective.weights, 0)]))
+        assert wait_until(lambda: status_values(estimator.send(message)[0].status[0]).get('metric') == 'true',
+                          TIMEOUT_S, 0.2)
+    finally:
+        estimator.process.close()
