@@ -309,6 +309,21 @@ def weak_perspective_keypoints(rotation, position, shape, keypoints, image: Imag
     return corrected, reference
 
 
+def _nearest_scaled_rows(affine: np.ndarray):
+    """For each (2, 3) A = U Sigma V^T: the orthonormal rows U V^T = (A A^T)^(-1/2) A (its polar
+    factor) and the mean singular value, in closed form for the 2 x 2 matrix A A^T
+    (sqrt(M) = (M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M))): a batched SVD is 10 times
+    slower here."""
+    gram = affine @ np.transpose(affine, (0, 2, 1))                              # (m, 2, 2)
+    root_det = np.sqrt(np.maximum(np.linalg.det(gram), 0.0))
+    trace_root = np.sqrt(np.maximum(gram[:, 0, 0] + gram[:, 1, 1] + 2.0 * root_det, 1e-300))
+    root = (gram + root_det[:, None, None] * np.eye(2)) / trace_root[:, None, None]   # sqrt(A A^T)
+    det_root = root[:, 0, 0] * root[:, 1, 1] - root[:, 0, 1] * root[:, 1, 0]
+    inverse = np.stack([np.stack([root[:, 1, 1], -root[:, 0, 1]], axis=1),
+                        np.stack([-root[:, 1, 0], root[:, 0, 0]], axis=1)], axis=1) / det_root[:, None, None]
+    return inverse @ affine, 0.5 * trace_root           # sigma_1 + sigma_2 = trace of sqrt(A A^T)
+
+
 def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples: int = 500, seed: int = 0,
                                confidence: float = 0.999, batches: int = 6, count: int = 1,
                                distinct_deg: float = 30.0) -> list:
@@ -338,11 +353,9 @@ def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples
             solution = np.linalg.solve(design[conditioned], pixels[picks[conditioned]])  # (m, 4, 2)
             affine = np.transpose(solution[:, :3, :], (0, 2, 1))                          # (m, 2, 3)
             translation = solution[:, 3, :]
-            u, sigma, vt = np.linalg.svd(affine, full_matrices=False)
-            rows = u @ vt                                                                  # (m, 2, 3)
-            scale = sigma.mean(axis=1)
-            image = scale[:, None, None] * np.einsum('mij,nj->mni', rows, points) + translation[:, None, :]
-            residuals_sq = np.sum((image - pixels) ** 2, axis=2)
+            rows, scale = _nearest_scaled_rows(affine)
+            image = scale[:, None, None] * (rows @ points.T) + translation[:, :, None]       # (m, 2, n)
+            residuals_sq = np.sum((image - pixels.T) ** 2, axis=1)
             support = np.count_nonzero(residuals_sq < bound_sq, axis=1)
             cost = np.sum(np.minimum(residuals_sq, bound_sq), axis=1)
             for index in np.lexsort((cost, -support))[:8 * count]:
@@ -353,14 +366,20 @@ def consensus_weak_perspective(model_points, keypoints, bound_px: float, samples
             if all_inliers >= 1.0 or (all_inliers > 0.0 and
                                       drawn >= np.log(1.0 - confidence) / np.log(1.0 - all_inliers)):
                 break
+    if not pool:
+        return []
+    pool.sort(key=lambda entry: entry[:2])
+    rows = np.array([entry[2] for entry in pool])
+    rotations = np.concatenate([rows, np.cross(rows[:, 0], rows[:, 1])[:, None, :]], axis=1)
+    # cos of the angle between every two hypotheses: (trace(R_a R_b^T) - 1) / 2
+    cosines = (np.einsum('aij,bij->ab', rotations, rotations) - 1.0) / 2.0
     chosen = []
-    for _, _, (r1, r2), scale, translation in sorted(pool, key=lambda entry: entry[:2]):
-        rotation = np.vstack([r1, r2, np.cross(r1, r2)])
-        if all(rotation_angle_deg(rotation, other[0]) > distinct_deg for other in chosen):
-            chosen.append((rotation, scale, translation))
+    for index in range(len(pool)):
+        if all(cosines[index, other] < np.cos(np.radians(distinct_deg)) for other in chosen):
+            chosen.append(index)
             if len(chosen) == count:
                 break
-    return chosen
+    return [(rotations[i], pool[i][3], pool[i][4]) for i in chosen]
 
 
 # ---------------------------------------------------------------------------- the solver
@@ -377,6 +396,15 @@ DECISIVE_SUPPORT = 8
 # car (perspective, 30 views per rate): 6 flags every failure up to 70 % outliers and 3-27 % of
 # the good estimates at 70 %; the model's K + 5 rule (9 for the car) flags all at 60 %.
 TRUSTED_SUPPORT = 6
+# 4-point weak-perspective samples are drawn in vectorized batches of AFFINE_BATCH, at most
+# AFFINE_DRAWS_PER_P3P per P3P draw allowed (an all-inlier 4-point sample is rarer than a
+# 3-point one: at 30 % inliers by a factor 1 / 0.3).
+AFFINE_BATCH = 500
+AFFINE_DRAWS_PER_P3P = 3
+# Inlier sets flatter than this (sigma_3 / sigma_1 of their model points) also try their
+# reflection twin. The car's keypoints: 0.2 for all of them, 0.02 for the planar subsets that
+# weak-perspective GNC kept when it flipped.
+TWIN_PLANARITY = 0.1
 # Re-estimates of the noise level that weighs the shape prior in the final fit.
 PRIOR_ROUNDS = 2
 # Hypotheses whose rotations differ by more than this are different answers (degrees).
@@ -555,6 +583,8 @@ class CameraShapeSharp:
         fits = [fit]
         if np.count_nonzero(fit.inliers) >= 3:
             model_points = metric_shape(self.basis, fit.fit.coefficients)[fit.inliers]
+            if planarity(model_points) > TWIN_PLANARITY:
+                return fits
             centroid = model_points.mean(axis=0)
             for twin in reflection_twins(fit.fit.rotation, model_points):
                 position = fit.fit.position + (fit.fit.rotation - twin) @ centroid
@@ -581,7 +611,8 @@ class CameraShapeSharp:
         hypotheses = []
         intrinsics = camera.intrinsics
         for rotation, scale, translation in consensus_weak_perspective(
-                self.mean_shape[index], keypoints[index], self.noise_bound, self.consensus_samples, self.seed,
+                self.mean_shape[index], keypoints[index], self.noise_bound, AFFINE_BATCH, self.seed,
+                batches=max(1, -(-self.consensus_samples * AFFINE_DRAWS_PER_P3P // AFFINE_BATCH)),
                 count=self.consensus_hypotheses, distinct_deg=DISTINCT_ROTATION_DEG):
             depth = intrinsics.fx / scale if not camera.weak else 1.0 / scale
             position = (_weak_position(translation, scale) if camera.weak else
@@ -651,9 +682,12 @@ class CameraShapeSharp:
         best = min(candidates, key=lambda c: c.cost)
         suspect = self._suspicion(best, candidates)
         prior_weight = self.prior_weight(self.noise_bound / 3.0)
+        noise_used = self.noise_bound / 3.0
         for _ in range(PRIOR_ROUNDS if self.shape_prior > 0 else 0):
             noise_px = self._noise_level(best)
-            prior_weight = self.prior_weight(noise_px)
+            if abs(noise_px - noise_used) <= 0.1 * noise_used:
+                break                          # the prior's weight would change by < 20 %
+            noise_used, prior_weight = noise_px, self.prior_weight(noise_px)
             best = self._robust_fit(best.source, best.fit.rotation, best.fit.position, best.fit.coefficients,
                                     keypoints, visible, camera, fit_shape=True, noise_px=noise_px)
         return self._estimate(problem, best, camera, suspect, start, prior_weight)
