@@ -21,6 +21,8 @@ import re
 import sys
 from pathlib import Path
 
+from bench.bench_vs_pnp import TARGET_LABELS
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / 'bench' / 'results'
 BLOCK = re.compile(r'(<!-- table: (?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- end table -->)', re.DOTALL)
@@ -85,7 +87,7 @@ def vs_pnp_targets() -> str:
             verdict = result['targets'][name]
             cells.append('-' if verdict['pass'] is None else ('pass' if verdict['pass'] else
                                                               f"FAIL ({verdict['detail']})"))
-        lines.append(f"| {name.replace('_', ' ')} | " + ' | '.join(cells) + ' |')
+        lines.append(f"| {TARGET_LABELS.get(name, name)} | " + ' | '.join(cells) + ' |')
     return '\n'.join(lines) + '\n'
 
 
