@@ -3,6 +3,7 @@ a parameter change that rebuilds the solvers (Shape*'s relaxation for the car, a
 does not block the executor, is still refused synchronously when invalid, and applies once
 built; the node started by its entry point sizes the BLAS thread pools of itself and of its
 solver processes whatever the environment says."""
+import re
 import sys
 import threading
 import time
@@ -72,8 +73,10 @@ def test_a_solver_rebuild_does_not_block_the_executor(peer, processes):
         assert result.successful, result.reason
         assert set_s < CALLBACK_BUDGET_S, f'set_parameters took {set_s:.2f} s'
         assert latencies and max(latencies) < CALLBACK_BUDGET_S, f'get_parameters up to {max(latencies):.2f} s'
-        print(f'\nsolver_processes={processes}: set_parameters {1e3 * set_s:.0f} ms, '
-              f'get_parameters max {1e3 * max(latencies):.0f} ms over {len(latencies)} calls', file=sys.stderr)
+        callback = re.search(r'parameters changed \(solver=shape_star\) in ([0-9.]+) ms', estimator.process.log())
+        print(f'\nsolver_processes={processes}: set_parameters {1e3 * set_s:.0f} ms (callback '
+              f'{callback.group(1) if callback else "?"} ms), get_parameters max {1e3 * max(latencies):.0f} ms '
+              f'over {len(latencies)} calls', file=sys.stderr)
         # The change applies once built; frames are answered all along.
         deadline = time.monotonic() + TIMEOUT_S
         stamp = 2
