@@ -88,7 +88,11 @@ def test_every_imported_third_party_module_is_declared():
     assert not undeclared, f'imported but not in package.xml: {undeclared}'
 
 
+# No wheel exists for these (ros2 launch needs a ROS install); the launch file's test stubs them.
+NO_WHEEL = {'launch', 'launch_ros'}
+
+
 def test_the_ros_packages_depended_on_are_importable_here():
     for key in package_keys()['exec_depend']:
-        if key in ROS_PACKAGES:
+        if key in ROS_PACKAGES - NO_WHEEL:
             assert importlib.util.find_spec(key) is not None, key
