@@ -25,6 +25,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
+        # colcon.pkg registers these: the command-line tools on PATH in a sourced colcon workspace
+        ('share/' + package_name + '/hook', sorted(glob('hook/shape_estimator_cli.*'))),
     ] + config_data_files(),
     install_requires=['setuptools'],
     zip_safe=True,

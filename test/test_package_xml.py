@@ -96,3 +96,21 @@ def test_the_ros_packages_depended_on_are_importable_here():
     for key in package_keys()['exec_depend']:
         if key in ROS_PACKAGES - NO_WHEEL:
             assert importlib.util.find_spec(key) is not None, key
+
+
+def test_a_colcon_install_puts_the_tools_where_ros2_run_and_path_find_them():
+    """setup.cfg installs the console scripts to lib/shape_estimator (ros2 run); colcon.pkg
+    registers hooks, installed by setup.py, that put that directory on PATH when the workspace
+    is sourced (checked here by hand with colcon 0.x: `. install/setup.bash; command -v shape-eval`)."""
+    import configparser
+    import json
+    config = configparser.ConfigParser()
+    config.read(REPO / 'setup.cfg')
+    assert config['install']['install_scripts'] == '$base/lib/shape_estimator'
+    hooks = json.loads((REPO / 'colcon.pkg').read_text())['hooks']
+    setup = (REPO / 'setup.py').read_text()
+    assert "'/hook', sorted(glob('hook/shape_estimator_cli.*'))" in setup
+    for hook in hooks:
+        assert hook.startswith('share/shape_estimator/hook/')
+        text = (REPO / 'hook' / Path(hook).name).read_text()
+        assert 'PATH' in text and 'lib/shape_estimator' in text, hook
