@@ -43,7 +43,7 @@ from msg_adapters.camera_info import intrinsics_from_camera_info
 from msg_adapters.keypoints import INPUT_TYPES, frame_from_message, message_type, stamp_to_ns
 from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import DetectionError
-from shape_estimator.parallel import PipelineSpec, ProcessPool, WorkerDied, blas_threads, limit_blas_threads
+from shape_estimator.parallel import PipelineBuildError, PipelineSpec, ProcessPool, WorkerDied, limit_blas_threads
 from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, DetectionResult, EstimationPipeline,
                                       FrameResult, PipelineConfig, load_models)
 from shape_estimator.problem import ProblemError
@@ -226,6 +226,9 @@ class ShapeEstimatorNode(Node):
             try:
                 self._pool.warm_up()
                 self._pool.prepare(self._active).result(timeout=300)
+            except PipelineBuildError as error:      # valid settings whose solvers cannot be built
+                self._pool.shutdown()
+                raise ProblemError('solver', str(error)) from None
             except BaseException:
                 self._pool.shutdown()
                 raise
@@ -567,7 +570,7 @@ class ShapeEstimatorNode(Node):
         self._publish(self._coefficients, estimate_messages.coefficients_message(result, num_coefficients))
         self._publish(self._certificates, estimate_messages.certificates_message(result, stamp_ns, self._name_prefix))
         self._publish(self._estimates, typed_messages.estimates_message(result, stamp_ns,
-                                                                        values['coefficient_output']))
+                                                                        spec.config.coefficient_output))
         if values['publish_markers']:
             edges = {category: model.edges for category, model in spec.models.items()}
             self._publish(self._markers, estimate_messages.markers_message(result, stamp_ns, edges,

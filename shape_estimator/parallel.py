@@ -481,10 +481,11 @@ class ProcessPool:
         with self._condition:
             if kind == 'build':
                 self._building = False
-                item[1].done('')                  # the replacement builds the pool's specs on start
             else:
                 self._jobs.appendleft(item)
             self._condition.notify_all()
+        if kind == 'build':                       # outside the lock: it may run the caller's callbacks
+            item[1].done('')                      # (the replacement builds the pool's specs on start)
 
     def release_build(self) -> None:
         with self._condition:
