@@ -163,7 +163,7 @@ class DetectionResult:
     visible: int = 0
     inliers: int = 0
     solve_ms: float = 0.0
-    suspect: str = ''
+    suspect: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -175,10 +175,13 @@ class DetectionResult:
 
     @property
     def trusted(self) -> bool:
-        """Whether the published status is OK (trust the estimate) rather than WARN (``suspect``
-        says why): for shape_sharp, an estimate whose consensus is decisive and unambiguous
-        (shape_estimator.perspective.CameraShapeSharp); for the other solvers, a certified one."""
-        return self.ok and not self.suspect
+        """Whether the published status is OK (trust the estimate) rather than WARN: for
+        shape_sharp, an estimate whose consensus is decisive and unambiguous (``suspect`` says
+        why not; shape_estimator.perspective.CameraShapeSharp); for the other solvers, which
+        assess nothing (``suspect`` None), a certified one."""
+        if not self.ok:
+            return False
+        return self.certified if self.suspect is None else not self.suspect
 
     @property
     def depth(self) -> float:
@@ -344,8 +347,7 @@ class EstimationPipeline:
             estimate=estimate, position=position, quaternion=Rotation.from_matrix(rotation).as_quat(),
             keypoints_camera=keypoints_camera, coefficients=published, scale=scale,
             metric=intrinsics is not None, units=units, perspective=perspective,
-            visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(used)), solve_ms=solve_ms,
-            suspect='' if estimate.certificate.certified else 'not certified')
+            visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(used)), solve_ms=solve_ms)
 
     def _camera_result(self, detection, weights, found: CameraEstimate, solve_ms: float) -> DetectionResult:
         """A CameraShapeSharp estimate: metric in the camera optical frame with intrinsics, else
