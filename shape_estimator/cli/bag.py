@@ -2,6 +2,8 @@
 
     shape-bag synth  -o BAG [--model FILE] [--input-type point_cloud2] [--outlier-rates 0,0.1,...]
                      [--frames-per-rate N] [--rate HZ] [--camera perspective] [--storage mcap|sqlite3]
+    shape-bag synth  -o BAG --trajectory pass|turn|stop_and_go|circle|mixed [--duration S] [--rate HZ]
+                     [--cars N] [--speed M/S] [--outlier-rate R] [--persistent-ids] ...
     shape-bag play   BAG [--rate FACTOR] [--loop] [--remap OLD:=NEW ...] [--start-offset S] [--topics T ...]
     shape-bag record -o BAG [--all | TOPIC ...] [--duration S] [--storage mcap|sqlite3]
     shape-bag info   BAG
@@ -15,6 +17,13 @@ weights summing to 1: the node's 'normalized' output), and the full truth of eve
 JSON in a std_msgs/String (shape_estimator.evaluation.TruthFrame: rotation, position,
 coefficients, per-keypoint inliers, outlier rate). The scene parameters are in metadata.yaml
 under custom_data 'shape_estimator.scene'.
+
+Without --trajectory the frames are independent views (shape_estimator.synth.generate_scene),
+sweeping the outlier rates; with it, a smooth stream of cars driving on a road past a fixed
+camera (shape_estimator.synth.generate_stream: persistent shapes, poses from the trajectories,
+visibility from the pose, detections in random order per frame), whose truth detections carry
+the car's persistent 'track_id' besides 'index' (the detection's id in the message), and whose
+truth frames list the cars on the road that gave no detection ('undetected').
 
 Stamps: every message of a frame has the frame's stamp (start + i / rate); the bag timestamp
 is the same, except for the camera_info, written 20 ms (at most a quarter period) earlier so
@@ -40,6 +49,8 @@ from pathlib import Path
 import numpy as np
 
 from ..bag import SCENE_METADATA_KEY, STORAGES, BagError, BagWriter, bag_info, check_msgtype, read_messages
+from ..synth import TRAJECTORIES as STREAM_TRAJECTORIES
+from ..synth import StreamConfig
 from .common import InputError, run
 
 DEFAULT_MODEL = 'config/models/car.yaml'
@@ -53,6 +64,14 @@ SYNTH_TOPICS = {
     'truth': '/ground_truth/scenes',
 }
 SYNTH_INPUT_TYPES = ('point_cloud2', 'float32_multi_array')
+SWEEP_RATE_HZ = 2.0                 # independent views: frames per second
+STREAM_RATE_HZ = 10.0               # smooth streams (--trajectory): frames per second
+STREAM_OUTLIER_RATE = 0.1
+STREAM_DEFAULTS = StreamConfig()
+# StreamConfig fields -> the synth options that set them (for error messages).
+STREAM_OPTIONS = {'duration_s': '--duration', 'rate_hz': '--rate', 'speed_mps': '--speed', 'camera_height_m':
+                  '--camera-height', 'camera_pitch_deg': '--camera-pitch', 'image_width': '--width',
+                  'image_height': '--height', 'missing_rate': '--missing-rate'}
 # camera_info is written this long (at most a quarter period) before its frame, so that a node
 # has the intrinsics before the first keypoints arrive.
 CAMERA_INFO_LEAD_NS = 20_000_000
@@ -241,6 +260,109 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
     return {'bag': str(output), 'storage': storage, 'frames': frame_number, 'input_type': input_type,
             'duration_s': (frame_number - 1) * period_ns / 1e9 if frame_number else 0.0, 'topics': SYNTH_TOPICS,
             'scene': base_config.to_dict(), 'intrinsics': intrinsics}
+
+
+def synthesize_stream(output, model_file: str = DEFAULT_MODEL, category: str = '', input_type: str = 'point_cloud2',
+                      seed: int = 0, storage: str = 'mcap', overwrite: bool = False,
+                      start_stamp_ns: int = DEFAULT_START_STAMP_NS, progress: bool = False, **stream_options) -> dict:
+    """Write a bag of a smooth car stream (shape_estimator.synth.generate_stream; see the module
+    docstring for the topics). ``stream_options`` are StreamConfig fields (trajectory,
+    duration_s, rate_hz, cars, speed_mps, outlier_rate, persistent_ids, ...).
+
+    Per frame, the detections in the message are in the stream's (random) order; the
+    PointCloud2 'detection' field is the car's persistent track id with ``persistent_ids``,
+    else the detection's position in the message (a Float32MultiArray has no ids: its rows
+    are in that order). Each truth detection's 'index' is that id, and its 'track_id' the
+    car's persistent id; a frame's 'undetected' lists the cars on the road that gave no
+    detection. A frame without detections is written too (an empty message)."""
+    from rclpy.serialization import serialize_message
+    from scipy.spatial.transform import Rotation
+
+    from msg_adapters.camera_info import camera_info_from_intrinsics
+    from msg_adapters.estimates import coefficients_message, poses_message
+    from msg_adapters.keypoints import float32_multi_array_from_frame, ns_to_stamp, point_cloud2_from_frame
+    from std_msgs.msg import String
+
+    from ..detections import Detection, Frame
+    from ..evaluation import TruthDetection, TruthFrame
+    from ..models import load_model
+    from ..pipeline import DetectionResult, FrameResult
+    from ..resources import resolve_share_path
+    from ..synth import StreamConfig, generate_stream
+
+    if input_type not in SYNTH_INPUT_TYPES:
+        raise InputError(f'--input-type: expected one of {", ".join(SYNTH_INPUT_TYPES)}, got {input_type!r}')
+    try:
+        model = load_model(resolve_share_path(model_file))
+    except OSError as error:   # ResourceError: not found in the share directories
+        raise InputError(f'--model: {error}') from None
+    category = category or model.name
+    config = StreamConfig(**stream_options)
+    if config.persistent_ids and input_type != 'point_cloud2':
+        raise InputError('--persistent-ids: only PointCloud2 input carries detection ids (--input-type point_cloud2)')
+    stream = generate_stream(model, config, seed)
+    intrinsics = config.intrinsics
+    period_ns = 1e9 / config.rate_hz
+    camera_info_lead_ns = min(CAMERA_INFO_LEAD_NS, int(period_ns) // 4)
+    bar = Progress(len(stream.frames), 'synth', enabled=progress)
+    with BagWriter(output, storage=storage, overwrite=overwrite) as writer:
+        writer.set_custom_data(SCENE_METADATA_KEY, {
+            'model_file': model_file, 'category': category, 'input_type': input_type, 'seed': seed,
+            'rate_hz': config.rate_hz, 'stream': config.to_dict(), 'topics': SYNTH_TOPICS,
+            'start_stamp_ns': start_stamp_ns,
+            'cars': [{'track_id': car.track_id, 'pattern': car.pattern, 'start_s': car.start_s,
+                      'end_s': car.end_s if np.isfinite(car.end_s) else None,
+                      'metric_coefficients': car.metric_coefficients.tolist()} for car in stream.cars],
+        })
+        detected = 0
+        for frame in stream.frames:
+            stamp_ns = start_stamp_ns + int(round(frame.index * period_ns))
+            detections = [Detection.create(category, d.keypoints, d.weights, d.detection_id) for d in frame.detections]
+            message_frame = Frame(stamp_ns, CAMERA_FRAME_ID, detections)
+            keypoints = (point_cloud2_from_frame(message_frame, [category]) if input_type == 'point_cloud2'
+                         else float32_multi_array_from_frame(message_frame))
+            truth, results = [], []
+            metric = config.camera == 'perspective'
+            for position_in_message, item in enumerate(frame.detections):
+                index = item.detection_id if input_type == 'point_cloud2' else position_in_message
+                scene = item.truth
+                truth.append(TruthDetection(index=index, category=category, rotation=scene.rotation,
+                                            coefficients=scene.metric_coefficients,
+                                            position=scene.position if metric else None,
+                                            translation_px=scene.translation, inliers=scene.inliers,
+                                            observed=item.observed))
+                results.append(DetectionResult(index=index, category=category, solver='ground_truth',
+                                               position=scene.position if metric else np.array([*scene.translation, 0.0]),
+                                               quaternion=Rotation.from_matrix(scene.rotation).as_quat(),
+                                               coefficients=scene.metric_coefficients, metric=metric))
+            truth_data = TruthFrame(stamp_ns=stamp_ns, frame=frame.index, outlier_rate=config.outlier_rate,
+                                    detections=tuple(truth), models={category: model_file}).to_dict()
+            for entry, item in zip(truth_data['detections'], frame.detections):
+                entry['track_id'] = int(item.track_id)
+            truth_data['undetected'] = [int(t) for t in frame.undetected]
+            truth_data['time_s'] = frame.time_s
+            truth_result = FrameResult(stamp_ns, CAMERA_FRAME_ID, results)
+            messages = []
+            if metric:
+                camera_info = camera_info_from_intrinsics(intrinsics, config.image_width, config.image_height,
+                                                          CAMERA_FRAME_ID)
+                camera_info.header.stamp = ns_to_stamp(stamp_ns)
+                messages.append((SYNTH_TOPICS['camera_info'], stamp_ns - camera_info_lead_ns, camera_info))
+            messages += [
+                (SYNTH_TOPICS['keypoints'], stamp_ns, keypoints),
+                (SYNTH_TOPICS['poses'], stamp_ns, poses_message(truth_result, stamp_ns)),
+                (SYNTH_TOPICS['coefficients'], stamp_ns, coefficients_message(truth_result, model.num_shapes)),
+                (SYNTH_TOPICS['truth'], stamp_ns, String(data=json.dumps(truth_data))),
+            ]
+            for topic, timestamp, message in messages:
+                writer.add_topic(topic, type_name(message))
+                writer.write(topic, timestamp, serialize_message(message))
+            detected += len(frame.detections)
+            bar.update()
+    frames = len(stream.frames)
+    return {'bag': str(output), 'storage': storage, 'frames': frames, 'input_type': input_type,
+            'duration_s': (frames - 1) * period_ns / 1e9 if frames else 0.0, 'topics': SYNTH_TOPICS,
+            'stream': config.to_dict(), 'intrinsics': intrinsics, 'detections': detected, 'cars': len(stream.cars)}
 
 
 # ---------------------------------------------------------------------------- play
@@ -432,17 +554,40 @@ def parse_args(argv):
     synth.add_argument('--model', default=DEFAULT_MODEL, help=f'model file (default {DEFAULT_MODEL})')
     synth.add_argument('--category', default='', help="category name (default: the model's name)")
     synth.add_argument('--input-type', default='point_cloud2', choices=SYNTH_INPUT_TYPES)
-    synth.add_argument('--outlier-rates', default=','.join(f'{r:g}' for r in DEFAULT_OUTLIER_RATES),
-                       help='comma-separated outlier rates, swept in order')
-    synth.add_argument('--frames-per-rate', type=int, default=10)
-    synth.add_argument('--rate', type=float, default=2.0, help='frames per second (default 2)')
-    synth.add_argument('--detections', type=int, default=1, help='detections per frame')
+    synth.add_argument('--outlier-rates', default=None,
+                       help='independent views: comma-separated outlier rates, swept in order '
+                            f'(default {",".join(f"{r:g}" for r in DEFAULT_OUTLIER_RATES)})')
+    synth.add_argument('--frames-per-rate', type=int, default=None, help='independent views: frames per rate (default 10)')
+    synth.add_argument('--rate', type=float, default=None,
+                       help=f'frames per second (default {SWEEP_RATE_HZ:g}; with --trajectory {STREAM_RATE_HZ:g})')
+    synth.add_argument('--detections', type=int, default=None, help='independent views: detections per frame (default 1)')
     synth.add_argument('--seed', type=int, default=0)
     synth.add_argument('--camera', default='perspective', choices=('perspective', 'weak'))
-    synth.add_argument('--rotation', default='road', choices=('road', 'uniform'))
+    synth.add_argument('--rotation', default=None, choices=('road', 'uniform'), help='independent views (default road)')
     synth.add_argument('--noise-px', type=float, default=1.0)
     synth.add_argument('--missing-rate', type=float, default=0.0)
-    synth.add_argument('--depth', type=float, default=15.0, help='object distance in metres')
+    synth.add_argument('--depth', type=float, default=None, help='independent views: object distance in metres (default 15)')
+    synth.add_argument('--outlier-region', default='image', choices=('image', 'bbox'),
+                       help='outliers uniform in the image or in the bounding box of the true keypoints')
+    stream = synth.add_argument_group('smooth streams (shape_estimator.synth.StreamConfig; instead of independent views)')
+    stream.add_argument('--trajectory', default=None, choices=STREAM_TRAJECTORIES,
+                        help='cars moving on the road: pass, turn, stop_and_go, circle, or mixed (one of the '
+                             'first three per car); without it, independent views (the sweep of --outlier-rates)')
+    stream.add_argument('--duration', type=float, default=STREAM_DEFAULTS.duration_s, help='seconds')
+    stream.add_argument('--cars', type=int, default=STREAM_DEFAULTS.cars, help='concurrent car slots')
+    stream.add_argument('--speed', type=float, default=STREAM_DEFAULTS.speed_mps, help='cruise speed, m/s')
+    stream.add_argument('--outlier-rate', type=float, default=STREAM_OUTLIER_RATE,
+                        help='fraction of each detection\'s observed keypoints replaced by outliers')
+    stream.add_argument('--persistent-ids', action='store_true',
+                        help="the PointCloud2 'detection' field carries each car's track id (else its position "
+                             'in the message)')
+    stream.add_argument('--camera-height', type=float, default=STREAM_DEFAULTS.camera_height_m, help='metres')
+    stream.add_argument('--camera-pitch', type=float, default=STREAM_DEFAULTS.camera_pitch_deg,
+                        help='degrees down')
+    stream.add_argument('--visibility-threshold', type=float, default=STREAM_DEFAULTS.visibility_threshold,
+                        help='cosine above which a keypoint faces the camera (see StreamConfig)')
+    stream.add_argument('--min-visible', type=int, default=STREAM_DEFAULTS.min_visible,
+                        help='fewest observed keypoints of a detection (0: the least that determines the unknowns)')
     synth.add_argument('--fx', type=float, default=1000.0)
     synth.add_argument('--fy', type=float, default=1000.0)
     synth.add_argument('--width', type=int, default=1280)
@@ -476,15 +621,48 @@ def parse_args(argv):
 
 
 def command_synth(args) -> int:
+    if args.trajectory is not None:
+        return command_synth_stream(args)
     summary = synthesize(args.output, model_file=args.model, category=args.category, input_type=args.input_type,
-                         outlier_rates=parse_rates(args.outlier_rates), frames_per_rate=args.frames_per_rate,
-                         rate_hz=args.rate, detections_per_frame=args.detections, seed=args.seed,
+                         outlier_rates=parse_rates(args.outlier_rates if args.outlier_rates is not None
+                                                   else ','.join(f'{r:g}' for r in DEFAULT_OUTLIER_RATES)),
+                         frames_per_rate=10 if args.frames_per_rate is None else args.frames_per_rate,
+                         rate_hz=SWEEP_RATE_HZ if args.rate is None else args.rate,
+                         detections_per_frame=1 if args.detections is None else args.detections, seed=args.seed,
                          storage=args.storage, overwrite=args.overwrite, start_stamp_ns=args.start_stamp_ns,
-                         progress=True, camera=args.camera, rotation=args.rotation, noise_px=args.noise_px,
-                         missing_rate=args.missing_rate, depth=args.depth, fx=args.fx, fy=args.fy,
-                         image_width=args.width, image_height=args.height)
+                         progress=True, camera=args.camera, rotation=args.rotation or 'road', noise_px=args.noise_px,
+                         missing_rate=args.missing_rate, depth=15.0 if args.depth is None else args.depth,
+                         fx=args.fx, fy=args.fy, image_width=args.width, image_height=args.height,
+                         outlier_region=args.outlier_region)
     print(f'wrote {summary["bag"]}: {summary["frames"]} frames of {summary["input_type"]} over '
           f'{summary["duration_s"]:.1f} s ({summary["storage"]})')
+    return 0
+
+
+def command_synth_stream(args) -> int:
+    sweep_only = [name for name, value in (('--outlier-rates', args.outlier_rates), ('--frames-per-rate', args.frames_per_rate),
+                                           ('--detections', args.detections), ('--rotation', args.rotation),
+                                           ('--depth', args.depth)) if value is not None]
+    if sweep_only:
+        raise InputError(f'{", ".join(sweep_only)}: for independent views only; a --trajectory stream takes '
+                         '--outlier-rate, --cars, --duration, ...')
+    from ..problem import ProblemError
+    try:
+        summary = synthesize_stream(
+            args.output, model_file=args.model, category=args.category, input_type=args.input_type, seed=args.seed,
+            storage=args.storage, overwrite=args.overwrite, start_stamp_ns=args.start_stamp_ns, progress=True,
+            trajectory=args.trajectory, duration_s=args.duration, rate_hz=STREAM_RATE_HZ if args.rate is None else args.rate,
+            cars=args.cars, speed_mps=args.speed, camera=args.camera, image_width=args.width, image_height=args.height,
+            fx=args.fx, fy=args.fy, camera_height_m=args.camera_height, camera_pitch_deg=args.camera_pitch,
+            noise_px=args.noise_px, outlier_rate=args.outlier_rate, outlier_region=args.outlier_region,
+            missing_rate=args.missing_rate, visibility_threshold=args.visibility_threshold,
+            min_visible=args.min_visible, persistent_ids=args.persistent_ids)
+    except ProblemError as error:
+        option = STREAM_OPTIONS.get(error.field, '--' + error.field.replace('_', '-'))
+        raise InputError(f'{option}: {error}') from None
+    print(f'wrote {summary["bag"]}: {summary["frames"]} frames of {summary["input_type"]} over '
+          f'{summary["duration_s"]:.1f} s, {summary["cars"]} cars ({args.trajectory}), {summary["detections"]} '
+          f'detections ({summary["storage"]})')
     return 0
 
 
