@@ -9,6 +9,7 @@ import pytest
 from rclpy.serialization import serialize_message
 
 from msg_adapters import estimates as estimate_messages
+from msg_adapters import keypoints as keypoint_messages
 from shape_estimator.bag import BagWriter, deserialize, read_messages
 from shape_estimator.cli import bag as bag_cli
 from shape_estimator.cli import evaluate as evaluate_cli
@@ -256,3 +257,34 @@ def test_bad_inputs_are_one_line_errors(workspace, weak_bag, capsys):
     assert '/ground_truth/scenes: no ground truth' in error and error.count('\n') == 1
     assert evaluate_cli.main([str(weak_bag), '--offline', '--model', 'box']) == 2
     assert '--model: expected CATEGORY=FILE' in capsys.readouterr().err
+
+
+def test_recorded_poses_pair_with_their_statuses_after_a_rejected_detection(workspace):
+    """The PoseArray and the coefficient rows hold the estimated detections only; a rejected
+    detection before an estimated one must not shift the pairing (each status names its slot)."""
+    directory, model_file = workspace
+    bag = directory / 'two_per_frame'
+    bag_cli.synthesize(bag, model_file=model_file, outlier_rates=(0.0,), frames_per_rate=2, rate_hz=10.0,
+                       detections_per_frame=2, seed=4, camera='weak', noise_px=0.3)
+    model = small_model()
+    pipeline = EstimationPipeline({'box': model}, PipelineConfig(solver='altern'))
+    truths = [json.loads(deserialize(m).data) for m in read_messages(bag, ['/ground_truth/scenes'])]
+    inputs = [deserialize(m) for m in read_messages(bag, ['/keypoints'])]
+    outputs, expected = [], []
+    for truth, message in zip(truths, inputs):
+        frame = keypoint_messages.frame_from_point_cloud2(message, ['box'])
+        stamp = truth['stamp_ns']
+        second = frame.detections[1]
+        estimated = pipeline.process(Frame(stamp, 'camera', [second])).results[0]
+        rejected = DetectionResult(index=0, category='box', solver='altern', error='keypoints: too few')
+        outputs.append((FrameResult(stamp, 'camera', [rejected, estimated]), stamp, stamp + 5_000_000))
+        expected.append(angle_deg(estimated.rotation, np.array(truth['detections'][1]['rotation'])))
+    outputs_bag = directory / 'two_outputs'
+    write_node_outputs(outputs_bag, outputs)
+    report = directory / 'two_report'
+    assert evaluate_cli.main([str(bag), str(outputs_bag), '--report-dir', str(report), '--quiet']) == 0
+    rows = rows_of(report)
+    assert [r['status'] for r in rows] == ['failed', 'uncertified'] * 2
+    for row, error in zip(rows[1::2], expected):
+        assert number(row['rotation_error_deg']) == pytest.approx(error, abs=1e-6)
+        assert error < 2.0                                  # the pose of detection 1, not a stray one

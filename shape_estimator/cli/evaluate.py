@@ -211,13 +211,25 @@ def live_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]
         pose_array, rows = poses_by_stamp.get(stamp, (None, None))
         detections = []
         for position, status in enumerate(array.status):
-            pose = pose_array.poses[position] if pose_array is not None and position < len(pose_array.poses) else None
-            row = rows[position] if rows is not None and position < len(rows) else None
+            # The PoseArray and the coefficient rows hold the estimated detections only; each
+            # status names its slot ('pose_index'; bags of older nodes: one slot per status).
+            values = {kv.key: kv.value for kv in status.values}
+            slot = int(values['pose_index']) if 'pose_index' in values else (None if 'pose_index' in
+                                                                             _slot_keys(array) else position)
+            pose = (pose_array.poses[slot] if pose_array is not None and slot is not None
+                    and slot < len(pose_array.poses) else None)
+            row = rows[slot] if rows is not None and slot is not None and slot < len(rows) else None
             detections.append(_estimated_detection(pose, row, status))
         sent = stamp if headerless else input_received.get(stamp)
         latency = (received - sent) / 1e6 if sent is not None else float('nan')
         frames.append(EstimatedFrame(stamp, tuple(detections), latency))
     return frames, {'health': health, 'inputs_seen': len(inputs) if contents.input_topic in contents.topics else None}
+
+
+def _slot_keys(array) -> set:
+    """The value keys any status of a certificates message carries (a node that names pose slots
+    names them for every estimated detection)."""
+    return {kv.key for status in array.status for kv in status.values}
 
 
 def typed_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]:
