@@ -34,6 +34,15 @@ def level_of(result: DetectionResult) -> bytes:
     return OK if result.trusted else WARN
 
 
+def status_message(result: DetectionResult) -> str:
+    """The one-line text of a detection's status: the error (ERROR), else why the estimate is
+    suspect (WARN) and what is proven about it."""
+    if not result.ok:
+        return result.error
+    proof = result.estimate.certificate.reason or ('certified' if result.certified else 'not certified')
+    return f'suspect: {result.suspect}; {proof}' if result.suspect else proof
+
+
 def _number(value) -> str:
     value = float(value)
     return repr(value) if math.isfinite(value) else str(value).lower()
@@ -67,6 +76,8 @@ def certificate_values(result: DetectionResult, pose_index: int | None = None) -
     })
     if result.metric:
         values['depth'] = float(result.depth)
+    if result.suspect is not None:     # the estimator's own assessment (shape_sharp)
+        values['suspect'] = result.suspect
     values['coefficients'] = ' '.join(repr(float(c)) for c in result.coefficients)
     if estimate.inliers is not None:   # one '0'/'1' per keypoint, for inlier precision and recall
         values['inlier_mask'] = ''.join('1' if inlier else '0' for inlier in estimate.inliers)
@@ -90,12 +101,8 @@ def certificates_message(frame: FrameResult, stamp_ns: int, name_prefix: str) ->
     statuses = []
     slots = {id(result): i for i, result in enumerate(estimated(frame))}
     for result in frame.results:
-        if result.ok:
-            message = result.estimate.certificate.reason or ('certified' if result.certified else 'not certified')
-        else:
-            message = result.error
         statuses.append(DiagnosticStatus(level=level_of(result), name=f'{name_prefix}: detection {result.index}',
-                                         message=message, hardware_id=result.category,
+                                         message=status_message(result), hardware_id=result.category,
                                          values=_key_values(certificate_values(result, slots.get(id(result))))))
     return DiagnosticArray(header=_header(frame, stamp_ns), status=statuses)
 

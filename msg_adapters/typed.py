@@ -125,7 +125,7 @@ def estimate_entry(result, coefficient_output: str = 'normalized', message_types
     (PipelineConfig.coefficient_output)."""
     from geometry_msgs.msg import Point
 
-    from .estimates import level_of
+    from .estimates import level_of, status_message
     if message_types is None:
         from shape_estimator_msgs.msg import ShapeCertificate, ShapeEstimate
         message_types = (ShapeEstimate, ShapeCertificate)
@@ -150,7 +150,7 @@ def estimate_entry(result, coefficient_output: str = 'normalized', message_types
     estimate, certificate = result.estimate, result.estimate.certificate
     entry = ShapeEstimate(index=int(result.index), category=str(result.category), solver=str(result.solver),
                           level=ord(level_of(result)),
-                          message=certificate.reason or ('certified' if result.certified else 'not certified'),
+                          message=status_message(result),
                           metric=bool(result.metric), units=str(result.units),
                           coefficient_convention=coefficient_output, coefficients=coefficients, scale=scale,
                           keypoints=[Point(x=x, y=y, z=z) for x, y, z in keypoints.tolist()],

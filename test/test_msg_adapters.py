@@ -333,3 +333,17 @@ def test_default_params_file_and_docs_match_the_declared_parameters():
     assert documented == set(PARAMETERS)
     for name, (_, descriptor) in PARAMETERS.items():
         assert descriptor.description, name
+
+
+def test_a_suspect_estimate_is_warn_with_its_reason_and_a_trusted_one_ok_even_uncertified():
+    """shape_sharp's own assessment decides OK/WARN; the certificate is reported beside it."""
+    from dataclasses import replace
+    trusted = replace(make_result(0, certified=False), solver='shape_sharp', suspect='')
+    suspect = replace(make_result(1, certified=False), solver='shape_sharp', suspect='5 inliers, 6 needed')
+    message = estimates.certificates_message(FrameResult(1, 'cam', [trusted, suspect]), 0, '/n')
+    assert [status.level for status in message.status] == [DiagnosticStatus.OK, DiagnosticStatus.WARN]
+    assert message.status[0].message == 'why: gap too large'
+    assert message.status[1].message == 'suspect: 5 inliers, 6 needed; why: gap too large'
+    values = [estimates.status_values(status) for status in message.status]
+    assert [v['suspect'] for v in values] == ['', '5 inliers, 6 needed'] and values[1]['certified'] == 'false'
+    assert 'suspect' not in estimates.status_values(estimates.certificates_message(FRAME, 0, '/n').status[0])
