@@ -52,6 +52,9 @@ from shape_estimator.solvers import BNB_SOLVERS, SOLVERS
 NODE_NAME = 'shape_estimator'
 INPUT_QOS = ('best_effort', 'reliable')
 LATENCY_WINDOW = 200       # frames over which the health report's percentiles are taken
+# DDS history of a reliable input subscription: messages kept while the executor is busy (a
+# reliable keep-last reader with a short history loses samples when the process stalls).
+RELIABLE_INPUT_DEPTH = 100
 STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, never for a solve
 # A latched CameraInfo (reliable, transient local) is received by a second subscription; the
 # sensor-data one matches best-effort and reliable volatile publishers.
@@ -247,7 +250,8 @@ class ShapeEstimatorNode(Node):
         self._markers = self.create_publisher(MarkerArray, '~/markers', 10)
         self._estimates = self.create_publisher(typed_messages.message_type(), '~/estimates', 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        input_qos = qos_profile_sensor_data if self._values['input_qos'] == 'best_effort' else QoSProfile(depth=10)
+        input_qos = (qos_profile_sensor_data if self._values['input_qos'] == 'best_effort'
+                     else QoSProfile(depth=RELIABLE_INPUT_DEPTH))
         self._subscription = self.create_subscription(message_class, 'keypoints', self._on_keypoints, input_qos)
         if self._use_camera_info:
             self._camera_subscriptions = [

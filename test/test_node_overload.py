@@ -40,7 +40,9 @@ def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
     try:
         certificates = peer.subscribe(DiagnosticArray, f'/{NODE}/certificates')
         diagnostics = peer.subscribe(DiagnosticArray, '/diagnostics')
-        publisher = peer.publisher(PolygonStamped, f'/{NODE}/keypoints')
+        # A deep history on both sides: the count below is exact, so no sample may be overwritten
+        # in DDS while a process is starved of CPU (the whole suite on 2 cores: 499 of 500 once).
+        publisher = peer.publisher(PolygonStamped, f'/{NODE}/keypoints', 100)
         peer.wait_for_subscribers(publisher, timeout_s=60.0)
         peer.wait_for_publishers(f'/{NODE}/certificates', timeout_s=60.0)
         time.sleep(0.5)
