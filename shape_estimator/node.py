@@ -119,8 +119,8 @@ PARAMETERS = {
     'fy': _floating('Focal length y (pixels).', 0.0, 1e7, 0.0),
     'cx': _floating('Principal point x (pixels).', -1e7, 1e7, 0.0),
     'cy': _floating('Principal point y (pixels).', -1e7, 1e7, 0.0),
-    'use_camera_info': _plain('Subscribe to camera_info and use its intrinsics (fx, fy, cx, cy are then ignored); '
-                              'until one is received, frames are answered with ERROR and no pose.', False, True),
+    'use_camera_info': _plain('Subscribe to camera_info and use its intrinsics; until one is received, fx, fy, cx, '
+                              'cy serve if fx, fy > 0, else frames are answered with ERROR and no pose.', False, True),
     'frame_id': _plain('Frame id of the outputs when the input has none (Float32MultiArray, or an empty header '
                        'frame id) and no CameraInfo gives one.', 'camera_optical_frame'),
     'blas_threads': _integer('BLAS/OpenMP threads of the node and of each solver process (set by the node at '
@@ -273,8 +273,10 @@ class ShapeEstimatorNode(Node):
 
     # ------------------------------------------------------------------ configuration
     def _intrinsics(self, values) -> Intrinsics | None:
-        if self._use_camera_info:
-            return self._camera_intrinsics              # None until a CameraInfo arrives
+        if self._use_camera_info and self._camera_intrinsics is not None:
+            return self._camera_intrinsics
+        # Before the first CameraInfo, intrinsics given as parameters (an explicit, metric
+        # choice) serve; without them the frames wait (None: answered with ERROR, no pose).
         if values['fx'] > 0 and values['fy'] > 0:
             return Intrinsics(values['fx'], values['fy'], values['cx'], values['cy'])
         return None

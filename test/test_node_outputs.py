@@ -173,3 +173,22 @@ def test_without_camera_info_no_pose_is_published_as_metric(peer, toy_file):
                           TIMEOUT_S, 0.2)
     finally:
         estimator.process.close()
+
+
+def test_intrinsics_parameters_serve_until_the_first_camera_info(peer, toy_file):
+    """use_camera_info with fx..cy given (the demo's set-up): the frames before the first
+    CameraInfo are metric with the parameters' intrinsics, not rejected."""
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=820.0, cx=300.0, cy=250.0)
+    estimator = Estimator(peer, 'outputs_param_intrinsics', PolygonStamped, toy_parameters(
+        toy_file, input_type='polygon_stamped', use_camera_info=True, fx=800.0, fy=820.0, cx=300.0, cy=250.0))
+    try:
+        scene = generate_scene(TOY, config, 42)
+        message = polygon_stamped_from_frame(Frame(11, 'cam', [Detection.create('toy', scene.keypoints,
+                                                                                 scene.weights, 0)]))
+        certificates, poses, _, _ = estimator.send(message)
+        assert certificates.status[0].level != ERROR, certificates.status[0].message
+        values = status_values(certificates.status[0])
+        assert values['metric'] == 'true'
+        assert abs(poses.poses[0].position.z - scene.truth.position[2]) < 0.05 * scene.truth.position[2]
+    finally:
+        estimator.process.close()

@@ -127,7 +127,7 @@ class NodeHealth:
 
     def __init__(self, peer):
         from diagnostic_msgs.msg import DiagnosticArray
-        self.processed = self.dropped = self.rejected = 0
+        self.processed = self.dropped = self.rejected = self.failed = 0
         peer.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
 
     def _on_diagnostics(self, message) -> None:
@@ -137,11 +137,12 @@ class NodeHealth:
                 self.processed = int(values.get('frames_processed', 0))
                 self.dropped = int(values.get('frames_dropped', 0))
                 self.rejected = int(values.get('messages_rejected', 0))
+                self.failed = int(values.get('frames_failed', 0))
 
     @property
     def accounted(self) -> int:
-        """Frames the node has finished with: estimated, dropped or rejected."""
-        return self.processed + self.dropped + self.rejected
+        """Frames the node has finished with: estimated, dropped, rejected or failed."""
+        return self.processed + self.dropped + self.rejected + self.failed
 
 
 def spin(executor) -> None:
