@@ -27,6 +27,7 @@
     sdp_fallback: false         # true: solve the SDP when the fast dual certificate search fails (slow)
     certify_evaluations: 0      # spectra of the certificate search that exemplar models (car, human) need:
                                 # 150 certifies ~1/3 of car frames at ~2.6 frames/s; 0: uncertified, ~20 frames/s
+    shape_prior: 1.0            # shape_sharp: weight of the prior toward the mean shape (0: none; see docs/camera.md)
 
     # Keypoint scores -> weights: binary (1), linear (score) or squared (score^2), for scores
     # above score_threshold; others (and score <= 0 or NaN u/v) are missing.

@@ -104,6 +104,9 @@ PARAMETERS = {
                                     'models (car, human) need to certify: 150 certifies about a third of '
                                     'car frames at about 2.6 frames/s (2 solver processes); 0 (default) '
                                     'publishes them uncertified at once (about 20 frames/s).', 0, 100000, 0),
+    'shape_prior': _floating('shape_sharp: weight of the prior toward the category mean shape (1: coefficients '
+                             'spread as if drawn uniformly on the simplex; 0: none, the estimate can then be '
+                             'certified on noisy data).', 0.0, 1e6, 1.0),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
@@ -135,7 +138,7 @@ PARAMETERS = {
 }
 # Parameters that shape the pipeline (a change rebuilds it, re-using what it can).
 PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certify_time_limit_s', 'sdp_fallback',
-                       'certify_evaluations',
+                       'certify_evaluations', 'shape_prior',
                        'score_threshold', 'score_to_weight',
                        'min_visible_keypoints', 'coefficient_output', 'max_pixel_coordinate')
 

@@ -405,6 +405,10 @@ AFFINE_DRAWS_PER_P3P = 3
 # reflection twin. The car's keypoints: 0.2 for all of them, 0.02 for the planar subsets that
 # weak-perspective GNC kept when it flipped.
 TWIN_PLANARITY = 0.1
+# A certified optimum of eq. (11) on the corrected inliers vouches for the estimate when its
+# rotation is this close (degrees). Measured on noisy car views (1-2 px, 30 % outliers): the
+# certified optimum and the perspective estimate differ by 0.2 deg (median), 1.2 deg at most.
+CERTIFIED_ROTATION_DEG = 2.0
 # Re-estimates of the noise level that weighs the shape prior in the final fit.
 PRIOR_ROUNDS = 2
 # Hypotheses whose rotations differ by more than this are different answers (degrees).
@@ -444,10 +448,12 @@ class CameraEstimate:
 
     rotation (model -> camera), position (the model origin in the camera frame, model units;
     with no intrinsics (t_u / s, t_v / s, 1 / s), see ImageModel.weak_perspective), coefficients (K, sum 1: the metric
-    shape S(c)), scale (pixels per model unit at the inliers' mean depth, s of eq. (10));
-    weak: the same estimate as an Estimate of eq. (11) (rotation, translation in pixels,
+    shape S(c)), scale (pixels per model unit at the inliers' mean depth, s of eq. (10)),
+    translation (pixels: the image of the model origin at that depth, t of eq. (10));
+    weak: the estimate as an Estimate of eq. (11) (rotation, translation in pixels,
     coefficients s c) on the keypoints corrected to weak perspective, with inliers and the
-    certificate of that problem; source: the hypothesis that won; suspect: why the estimate
+    certificate of that problem; when certified, it is that problem's certified global optimum,
+    within CERTIFIED_ROTATION_DEG of ``rotation`` (see CameraShapeSharp._certified); source: the hypothesis that won; suspect: why the estimate
     should not be trusted ('' when nothing is suspicious); reprojection_rms_px over the
     inliers; weak_position: where weak perspective alone (footnote 2) would put the model
     origin for this rotation and shape (the position itself without intrinsics); cost: the
@@ -461,6 +467,7 @@ class CameraEstimate:
     position: np.ndarray
     coefficients: np.ndarray
     scale: float
+    translation: np.ndarray
     weak: Estimate
     source: str
     suspect: str
@@ -725,35 +732,47 @@ class CameraShapeSharp:
         weak_problem = ShapeProblem(corrected, self.basis, np.where(inliers, problem.weights, 0.0),
                                     problem.alpha, self.sx, self.sy)
         objective = weak_problem.objective(fit.rotation, translation, coefficients)
-        certificate = self._certificate(weak_problem, fit.rotation, coefficients, objective)
         rms = float(np.sqrt(np.mean(fit.residual_norms_sq()[inliers]))) if np.any(inliers) else float('inf')
-        elapsed = time.perf_counter() - start
         weak = Estimate(rotation=fit.rotation, translation=translation, coefficients=coefficients,
-                        objective=objective, certificate=certificate, solver=self.name, solve_time_s=elapsed,
+                        objective=objective, certificate=Certificate.none(''), solver=self.name,
                         inliers=inliers, weights=inliers.astype(float), inner_solver=best.source)
+        weak = replace(self._certified(weak_problem, weak), solve_time_s=time.perf_counter() - start)
         information, gradient = shape_information(fit, np.where(inliers, problem.weights, 0.0), self.basis, camera)
         weak_position = fit.position
         if not camera.weak and np.count_nonzero(inliers) >= 3:
             weak_position = weak_perspective_position(fit.rotation, shape[inliers], problem.keypoints[inliers],
                                                       scale, intrinsics)
-        return CameraEstimate(fit.rotation, fit.position, fit.coefficients, float(scale), weak, best.source,
+        return CameraEstimate(fit.rotation, fit.position, fit.coefficients, float(scale), translation, weak,
+                              best.source,
                               suspect, rms, weak_position, self.intrinsics is not None, best.cost,
                               information, gradient, prior_weight)
 
-    def _certificate(self, weak_problem: ShapeProblem, rotation, coefficients, objective: float) -> Certificate:
+    def _certified(self, weak_problem: ShapeProblem, weak: Estimate) -> Estimate:
+        """The weak-perspective form of the estimate with what Shape* proves on eq. (11) for the
+        corrected inliers: when it certifies the global optimum and that optimum's rotation is
+        within CERTIFIED_ROTATION_DEG of the estimate's, the weak form becomes that certified
+        optimum (its objective, bound and gap agree); otherwise the estimate's own weak form,
+        not certified, with the problem's valid lower bound and the gap to it."""
         certifier = self.certifier
         if certifier.collinear_basis and certifier.certify_evaluations == 0 and not certifier.sdp_fallback:
-            return Certificate.none('not searched: certify_evaluations is 0 for this nearly collinear basis '
-                                    'and there is no SDP fallback')
+            return replace(weak, certificate=Certificate.none(
+                'not searched: certify_evaluations is 0 for this nearly collinear basis and there is no SDP fallback'))
         try:
-            solved = certifier.solve_problem(weak_problem, initial_guess=(rotation, coefficients))
+            solved = certifier.solve_problem(weak_problem, initial_guess=(weak.rotation, weak.coefficients))
         except ProblemError as error:
-            return Certificate.none(f'not certified: {error}')
+            return replace(weak, certificate=Certificate.none(f'not certified: {error}'))
         bound = solved.certificate
-        zero = np.zeros_like(coefficients)
-        reference = weak_problem.objective(rotation, weak_problem.optimal_translation(rotation, zero), zero)
-        gap = relative_gap(objective, bound.lower_bound, reference)
-        certified = bool(gap <= certifier.gap_tolerance and not bound.coefficient_bound_active)
-        reason = ('certified: eq. (11) on the inliers corrected to weak perspective' if certified else
-                  f'not certified: gap {gap:.3g} to the valid bound of eq. (11) on the corrected inliers')
-        return replace(bound, certified=certified, relative_gap=gap, reason=reason)
+        inliers = int(np.count_nonzero(weak_problem.weights > 0))
+        apart = rotation_angle_deg(solved.rotation, weak.rotation)
+        if bound.certified and apart <= CERTIFIED_ROTATION_DEG:
+            reason = (f'certified: the global optimum of eq. (11) on the {inliers} inliers corrected to weak '
+                      f'perspective (relative gap {bound.relative_gap:.2g}) is {apart:.2f} deg from this rotation')
+            return replace(solved, certificate=replace(bound, reason=reason), solver=self.name,
+                           inliers=weak.inliers, weights=weak.weights, inner_solver=weak.inner_solver)
+        zero = np.zeros_like(weak.coefficients)
+        reference = weak_problem.objective(weak.rotation, weak_problem.optimal_translation(weak.rotation, zero), zero)
+        gap = relative_gap(weak.objective, bound.lower_bound, reference)
+        why = (f'the certified optimum of eq. (11) on the corrected inliers is {apart:.1f} deg away'
+               if bound.certified else f'eq. (11) on the corrected inliers: {bound.reason}')
+        return replace(weak, certificate=replace(bound, certified=False, relative_gap=gap,
+                                                 reason=f'not certified: {why}'))

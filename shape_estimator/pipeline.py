@@ -366,11 +366,12 @@ class EstimationPipeline:
             perspective = MetricPose(rotation, position, found.weak_position * units_factor, True,
                                      found.reprojection_rms_px, f'perspective fit from the {found.source} hypothesis')
         else:
-            rotation, position = image_plane_pose(estimate.rotation, estimate.translation)
-            keypoints_camera = estimate.shape(model.shapes) @ rotation.T + position
+            rotation, position = image_plane_pose(found.rotation, found.translation)
+            keypoints_camera = found.scale * np.tensordot(found.coefficients, model.shapes, axes=1) @ rotation.T \
+                + position
             units, perspective = 'px', None
         scale = found.scale
-        published = found.coefficients if self.config.coefficient_output == 'normalized' else estimate.coefficients
+        published = found.coefficients if self.config.coefficient_output == 'normalized' else found.scale * found.coefficients
         return DetectionResult(
             index=detection.index, category=detection.category, solver=estimate.solver,
             estimate=estimate, position=position, quaternion=Rotation.from_matrix(rotation).as_quat(),

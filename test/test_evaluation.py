@@ -119,12 +119,13 @@ def test_offline_evaluation_agrees_with_solving_the_scenes_directly(workspace, w
     for row, (scene,) in zip(rows, scenes):
         # The bag carries float32 pixels; the direct solve sees the same values.
         keypoints = scene.keypoints.astype(np.float32).astype(float)
-        estimate = solver.solve(keypoints, scene.weights).weak
+        found = solver.solve(keypoints, scene.weights)
+        estimate = found.weak                  # its inliers and certificate; the pose is found's
         truth = scene.truth
-        coefficients = estimate.coefficients / estimate.coefficients.sum()
+        coefficients = found.coefficients
         expected = {
-            'rotation_error_deg': angle_deg(estimate.rotation, truth.rotation),
-            'translation_error_px': np.linalg.norm(estimate.translation - truth.translation),
+            'rotation_error_deg': angle_deg(found.rotation, truth.rotation),
+            'translation_error_px': np.linalg.norm(found.translation - truth.translation),
             'shape_error': np.mean(np.linalg.norm(np.tensordot(coefficients, shapes, axes=1) - truth.shape, axis=1)),
             'coefficient_error': np.linalg.norm(coefficients - truth.metric_coefficients),
         }

@@ -233,13 +233,15 @@ def test_the_shape_prior_beats_the_mean_shape_and_no_prior():
 
 
 def test_certificate_agrees_with_an_independent_shape_star_solve():
-    """Every certificate the solver reports is checked here against Shape* solving the same
-    corrected problem independently: the lower bound never exceeds that optimum, and
-    'certified' means the published value is within the gap of the bound."""
+    """Every certificate the solver reports is checked here against Shape* (SCS path) solving
+    the same corrected problem independently: the lower bound never exceeds that optimum, and
+    'certified' means the weak form is that problem's optimum within the gap and the published
+    rotation lies within 2 degrees of it."""
     basis = toy_basis()
     model = BasisModel(name='toy', units='m', keypoint_names=tuple(f'k{i}' for i in range(12)), shapes=basis)
     certified = 0
-    for seed, noise, prior in ((0, 0.0, 1.0), (1, 0.0, 1.0), (2, 0.5, 0.0), (3, 0.5, 1.0), (4, 0.5, 0.0)):
+    for seed, noise, prior in ((0, 0.0, 1.0), (1, 0.0, 1.0), (2, 0.5, 0.0), (3, 0.5, 1.0), (4, 0.5, 0.0),
+                               (5, 1.0, 1.0)):
         scene = generate_scene(model, SceneConfig(camera='perspective', depth=20.0, noise_px=noise), seed)
         solver = CameraShapeSharp(basis, noise_bound=3.0, intrinsics=scene.config.intrinsics, shape_prior=prior)
         found = solver.solve(scene.keypoints, scene.weights)
@@ -250,16 +252,16 @@ def test_certificate_agrees_with_an_independent_shape_star_solve():
         assert weak.objective == pytest.approx(problem.objective(weak.rotation, weak.translation, weak.coefficients))
         independent = ShapeStar(basis, certify_candidates=False).solve_problem(problem)
         assert independent.certificate.certified
-        assert certificate.lower_bound <= independent.objective * (1 + 1e-6) + 1e-9
-        assert weak.objective >= independent.objective * (1 - 1e-6) - 1e-9
-        gap = (weak.objective - certificate.lower_bound) / max(weak.objective, 1e-300)
+        assert certificate.lower_bound <= independent.objective * (1 + 1e-6) + 1e-9     # a valid bound
+        assert weak.objective >= independent.objective * (1 - 1e-3) - 1e-9              # nothing beats the optimum
         if certificate.certified:
             certified += 1
-            assert gap <= 1e-3 or weak.objective <= 1e-9 * problem.objective(weak.rotation, weak.translation,
-                                                                               np.zeros(3))
+            assert weak.objective <= independent.objective * (1 + 2e-3) + 1e-9          # it is that optimum
+            assert rotation_angle_deg(weak.rotation, found.rotation) <= 2.0
+            assert rotation_angle_deg(independent.rotation, found.rotation) <= 2.1
         if noise == 0.0:
             assert certificate.certified, certificate.reason       # exact fits keep their exact shape
-    assert certified >= 2
+    assert certified >= 4
 
 
 def test_too_few_inliers_are_suspect():
