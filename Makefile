@@ -10,7 +10,7 @@ MSGS := shape_estimator_msgs
 MSGS_BUILD := $(VENV)/build/$(MSGS)
 MSGS_STAMP := $(VENV)/.msgs-installed
 MSGS_SOURCES := $(wildcard $(MSGS)/msg/*.msg) $(MSGS)/CMakeLists.txt $(MSGS)/package.xml
-PACKAGE_SOURCES := $(shell find shape_estimator msg_adapters config resource -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null) setup.py setup.cfg package.xml
+PACKAGE_SOURCES := $(shell find shape_estimator msg_adapters config resource launch hook -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null) setup.py setup.cfg package.xml
 # The venv prefix holds share/ament_index, so ament_index_python finds the installed package.
 # One BLAS thread per process: the matrices are small, and a second OpenBLAS thread per
 # process doubled the node's CPU per frame here without making it faster.

@@ -98,7 +98,9 @@ def cpu_seconds(pid: int) -> float:
         current = pending.pop()
         try:
             fields = Path(f'/proc/{current}/stat').read_text().rsplit(')', 1)[1].split()
-            children = Path(f'/proc/{current}/task/{current}/children').read_text().split()
+            # children of every thread: the node's solver processes are started by the pool's threads
+            children = [child for task in Path(f'/proc/{current}/task').iterdir()
+                        for child in (task / 'children').read_text().split()]
         except OSError:
             continue
         total += (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')

@@ -47,7 +47,7 @@ from shape_estimator.parallel import PipelineBuildError, PipelineSpec, ProcessPo
 from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, DetectionResult, EstimationPipeline,
                                       FrameResult, PipelineConfig, load_models)
 from shape_estimator.problem import ProblemError
-from shape_estimator.solvers import BNB_SOLVERS, SOLVERS
+from shape_estimator.solvers import SOLVERS
 
 NODE_NAME = 'shape_estimator'
 INPUT_QOS = ('best_effort', 'reliable')
@@ -299,11 +299,6 @@ class ShapeEstimatorNode(Node):
                                f'({", ".join(categories)})')
         config = PipelineConfig(intrinsics=self._intrinsics(values) if intrinsics is False else intrinsics,
                                 **{name: values[name] for name in PIPELINE_PARAMETERS}).validate()
-        # A solver-specific rule the settings' validate() does not know (the branch and bound's
-        # constructor checks it, but solvers are now built after the change is accepted).
-        if config.solver in BNB_SOLVERS and config.alpha != 0:
-            raise ProblemError('alpha', f'{config.solver} has no lasso term (its scale is fixed by sum(alpha) = 1); '
-                               f'use alpha = 0, got {config.alpha}')
         if active is not None and models is active.models and config == active.config:
             return active
         return PipelineSpec(models, config)

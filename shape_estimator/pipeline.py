@@ -92,6 +92,9 @@ class PipelineConfig:
             raise ProblemError('noise_bound', f'must be a positive number of pixels, got {self.noise_bound}')
         if not (np.isfinite(self.alpha) and self.alpha >= 0):
             raise ProblemError('alpha', f'must be >= 0, got {self.alpha}')
+        if self.solver in BNB_SOLVERS and self.alpha != 0:
+            raise ProblemError('alpha', f'{self.solver} has no lasso term (its scale is fixed by sum(alpha) = 1); '
+                               f'use alpha = 0, got {self.alpha}')
         if not 0 < self.gap_tolerance < 1:
             raise ProblemError('gap_tolerance', f'must be in (0, 1), got {self.gap_tolerance}')
         if not (np.isfinite(self.certify_time_limit_s) and self.certify_time_limit_s >= 0):

@@ -257,3 +257,9 @@ def test_resolve_share_path(tmp_path, monkeypatch):
         resolve_share_path('config/nothing.yaml')
     with pytest.raises(ResourceError, match='empty path'):
         resolve_share_path('')
+
+
+def test_branch_and_bound_with_a_lasso_term_is_refused_by_the_settings():
+    with pytest.raises(ProblemError, match='alpha: bnb_l1 has no lasso term'):
+        PipelineConfig(solver='bnb_l1', alpha=0.1).validate()
+    assert PipelineConfig(solver='bnb_l1', alpha=0.0).validate().alpha == 0.0
