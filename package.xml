@@ -15,6 +15,8 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
+  <!-- The typed output (~/estimates): the interface package of this repository. -->
+  <exec_depend>shape_estimator_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- launch/shape_estimator.launch.py (no wheel of these on PyPI: ros2 launch needs a ROS install) -->
   <exec_depend>launch</exec_depend>
