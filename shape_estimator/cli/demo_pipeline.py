@@ -46,6 +46,7 @@ HEALTH_WAIT_S = 1.5            # the node reports health once a second: wait for
 OUTPUT_TYPES = {f'{NODE}/poses': 'geometry_msgs/msg/PoseArray',
                 f'{NODE}/coefficients': 'std_msgs/msg/Float64MultiArray',
                 f'{NODE}/certificates': 'diagnostic_msgs/msg/DiagnosticArray',
+                f'{NODE}/estimates': 'shape_estimator_msgs/msg/ShapeEstimateArray',   # what shape-eval reads first
                 '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
 
 
