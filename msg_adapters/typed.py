@@ -109,8 +109,8 @@ def _finite_vector(values) -> list | None:
 def _rejected(result, message_types, reason: str, coefficient_output: str):
     """The entry of a detection without an estimate: level ERROR and why."""
     ShapeEstimate, ShapeCertificate = message_types
-    entry = ShapeEstimate(index=int(result.index), category=str(result.category), solver=str(result.solver),
-                          level=ERROR, message=reason, coefficient_convention=coefficient_output,
+    entry = ShapeEstimate(index=int(result.index), track_id=str(result.track_id), category=str(result.category),
+                          solver=str(result.solver), level=ERROR, message=reason, coefficient_convention=coefficient_output,
                           solve_time=_float(result.solve_ms) / 1e3)
     entry.pose.orientation.w = 1.0
     entry.certificate = ShapeCertificate(certified=False, objective=0.0, lower_bound=-math.inf,
@@ -148,8 +148,8 @@ def estimate_entry(result, coefficient_output: str = 'normalized', message_types
                          coefficient_output)
     ShapeEstimate, ShapeCertificate = message_types
     estimate, certificate = result.estimate, result.estimate.certificate
-    entry = ShapeEstimate(index=int(result.index), category=str(result.category), solver=str(result.solver),
-                          level=ord(level_of(result)),
+    entry = ShapeEstimate(index=int(result.index), track_id=str(result.track_id), category=str(result.category),
+                          solver=str(result.solver), level=ord(level_of(result)),
                           message=status_message(result),
                           metric=bool(result.metric), units=str(result.units),
                           coefficient_convention=coefficient_output, coefficients=coefficients, scale=scale,
@@ -158,6 +158,9 @@ def estimate_entry(result, coefficient_output: str = 'normalized', message_types
                           iterations=int(estimate.iterations), solve_time=_float(result.solve_ms) / 1e3)
     if estimate.inliers is not None:
         entry.inliers = [bool(v) for v in np.asarray(estimate.inliers, dtype=bool)]
+    fused = _finite_vector(result.fused_coefficients) if result.fused_coefficients is not None else None
+    if fused:
+        entry.fused_coefficients = fused
     entry.pose.position.x, entry.pose.position.y, entry.pose.position.z = position
     (entry.pose.orientation.x, entry.pose.orientation.y, entry.pose.orientation.z,
      entry.pose.orientation.w) = quaternion

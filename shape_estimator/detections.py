@@ -31,7 +31,8 @@ class Detection:
     index: the detection's position in the input (its id for PointCloud2 input);
     rejection: non-empty when the input adapter could delimit the detection but found its
     content invalid (e.g. an unknown category index); the pipeline then reports it as an
-    error without solving.
+    error without solving. hints: extra starts for the solver (shape_estimator.perspective
+    Hypothesis, e.g. a track's prediction; solvers without hypotheses ignore them).
     """
 
     category: str
@@ -39,6 +40,7 @@ class Detection:
     scores: np.ndarray
     index: int
     rejection: str = ''
+    hints: tuple = ()
 
     @classmethod
     def create(cls, category: str, keypoints, scores, index: int) -> 'Detection':

@@ -167,6 +167,9 @@ class DetectionResult:
     inliers: int = 0
     solve_ms: float = 0.0
     suspect: str | None = None
+    camera: CameraEstimate | None = None      # shape_sharp's full estimate (e.g. for a track's fusion)
+    track_id: str = ''                         # set by the caller that tracks objects
+    fused_coefficients: np.ndarray | None = None   # the track's shape, in coefficient_output's convention
 
     @property
     def ok(self) -> bool:
@@ -266,7 +269,10 @@ class EstimationPipeline:
         solver = self.solver_for(detection.category)
         start = time.perf_counter()
         try:
-            estimate = solver.solve(keypoints, weights)
+            if isinstance(solver, CameraShapeSharp):
+                estimate = solver.solve(keypoints, weights, hypotheses=detection.hints)
+            else:
+                estimate = solver.solve(keypoints, weights)
         except ProblemError as error:
             return self._error(detection, f'rejected by {self.config.solver}: {error}')
         except Exception as error:   # a solver bug must not take the node down; report it
@@ -381,7 +387,7 @@ class EstimationPipeline:
             keypoints_camera=keypoints_camera, coefficients=published, scale=scale,
             metric=found.metric, units=units, perspective=perspective,
             visible=int(np.count_nonzero(weights > 0)), inliers=int(np.count_nonzero(estimate.inliers)),
-            solve_ms=solve_ms, suspect=found.suspect)
+            solve_ms=solve_ms, suspect=found.suspect, camera=found)
 
     def _error(self, detection: Detection, message: str, solve_ms: float = 0.0) -> DetectionResult:
         return DetectionResult(index=detection.index, category=detection.category, solver=self.config.solver,

@@ -127,7 +127,7 @@ def test_round_trip_keeps_every_value_of_the_pipeline_results(frames):
             estimate, certificate = result.estimate, result.estimate.certificate
             expected_level = ShapeEstimate.OK if result.trusted else ShapeEstimate.WARN
             assert entry.level == expected_level
-            assert entry.message == (certificate.reason or ('certified' if result.certified else 'not certified'))
+            assert entry.message == estimate_messages.status_message(result)
             position, orientation = entry.pose.position, entry.pose.orientation
             np.testing.assert_array_equal([position.x, position.y, position.z], result.position)
             np.testing.assert_array_equal([orientation.x, orientation.y, orientation.z, orientation.w],
@@ -157,6 +157,18 @@ def test_round_trip_keeps_every_value_of_the_pipeline_results(frames):
     assert not altern.metric and not altern.certified and altern.estimate.inliers is None
     assert altern.estimate.certificate.lower_bound == -math.inf
     assert all(not frame.results[1].ok for _, frame in frames)
+
+
+def test_track_id_and_fused_shape_travel_with_the_estimate(frames):
+    from dataclasses import replace
+    for pipeline, frame in frames:
+        results = [replace(r, track_id=f'car-{i}', fused_coefficients=(None if not r.ok else r.coefficients * 0 + 0.5))
+                   for i, r in enumerate(frame.results)]
+        message = through_cdr(typed.estimates_message(replace(frame, results=results), stamp_ns=0,
+                                                      coefficient_output=pipeline.config.coefficient_output))
+        for i, (entry, result) in enumerate(zip(message.estimates, results)):
+            assert entry.track_id == f'car-{i}'
+            assert list(entry.fused_coefficients) == ([] if not result.ok else [0.5] * len(result.coefficients))
 
 
 def test_back_to_the_estimates_the_evaluation_takes_from_a_result(frames):

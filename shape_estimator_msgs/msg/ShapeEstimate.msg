@@ -9,7 +9,8 @@
 # behind the camera.
 
 # Levels of `level`, the same values as diagnostic_msgs/DiagnosticStatus.
-# OK: an estimate to trust (e.g. certified globally optimal).
+# OK: an estimate to trust (shape_sharp: a decisive, unambiguous consensus; other solvers:
+# certified globally optimal). Whether it is certified is in `certificate`.
 uint8 OK=0
 # WARN: estimated, but suspect (e.g. not certified: a local solver, or a gap above the
 # tolerance); message says why.
@@ -29,8 +30,8 @@ string COEFFICIENTS_WEAK_PERSPECTIVE="weak_perspective"
 # Position of the detection in the input message (PointCloud2 input: its detection id).
 uint32 index
 
-# The object track this detection belongs to; empty when there is none (the node does not
-# track objects yet).
+# The object track this detection belongs to; empty when there is none (tracking off, or the
+# detection is not associated to a track yet).
 string track_id
 
 # Object category, one of the node's `categories` (e.g. "car").
@@ -107,6 +108,13 @@ uint32 iterations
 
 # ---------------------------------------------------------------- proof and cost
 ShapeCertificate certificate
+
+# The shape of the track fused over its frames (the convention of coefficients; empty without
+# a track or before its first fusion): the object's coefficients are constant, so this is the
+# estimate to use for the shape, coefficients that of this frame alone. (It stands before a
+# float64 on purpose: an empty float64[] followed by a field that is not 8-byte aligned is
+# padded differently by Fast-CDR and by rosbags, the bag tools' reader.)
+float64[] fused_coefficients
 
 # Wall time spent estimating this detection, seconds.
 float64 solve_time
