@@ -355,7 +355,8 @@ class StreamConfig:
     then 25 m along the cross street, out of the side of the image), 'stop_and_go' (as 'pass',
     but braking smoothly to a stop 12-25 m from the camera, waiting 2-5 s, accelerating
     again), 'circle' (a roundabout of radius CIRCLE_RADIUS_M around CIRCLE_CENTRE_M,
-    counterclockwise, the cars evenly spaced and never leaving) or 'mixed' (each car one of
+    counterclockwise at one speed, the cars evenly spaced (so they never meet on the road, but
+    pass in front of each other in the image) and never leaving) or 'mixed' (each car one of
     pass, turn, stop_and_go at random). cars: car slots (concurrent cars): slot i drives in
     LANES[i % 4]; in every pattern but 'circle', when a car's path ends the slot's next car
     (a new car: new shape, new track id) enters 1-4 s later; the first car of each slot is
@@ -652,6 +653,7 @@ def draw_cars(config: StreamConfig, num_shapes: int, rng: np.random.Generator) -
     """The cars of a stream (see StreamConfig), track ids in order of their start time."""
     drafts = []          # (start time, pattern, coefficients, path, profile, end time)
     end_of_stream = config.num_frames / config.rate_hz
+    circle_speed = config.speed_mps * rng.uniform(0.7, 1.3) if config.trajectory == 'circle' else None
     for slot in range(config.cars):
         lane = LANES[slot % len(LANES)]
         if config.trajectory == 'circle':
@@ -659,9 +661,9 @@ def draw_cars(config: StreamConfig, num_shapes: int, rng: np.random.Generator) -
             centre = np.asarray(CIRCLE_CENTRE_M)
             start = centre + CIRCLE_RADIUS_M * np.array([np.cos(phase), np.sin(phase)])
             path = RoadPath(start, phase + np.pi / 2, closed=True).arc(CIRCLE_RADIUS_M, 2 * np.pi)
-            speed = config.speed_mps * rng.uniform(0.7, 1.3)
             coefficients = rng.dirichlet(np.full(num_shapes, config.dirichlet_concentration))
-            drafts.append((0.0, 'circle', coefficients, path, SpeedProfile([(1.0, speed, speed)]), float('inf')))
+            drafts.append((0.0, 'circle', coefficients, path, SpeedProfile([(1.0, circle_speed, circle_speed)]),
+                           float('inf')))
             continue
         start_time = None
         while True:

@@ -1,0 +1,478 @@
+"""Smooth car streams through the pipeline and the tracker (issue 16), first version: in this
+process, one core, frames processed in order, no node.
+
+Streams (shape_estimator.synth.generate_stream on config/models/car.yaml, perspective camera
+1280 x 720, fx = fy = 1000, camera 1.5 m above the road, 1 px noise, no missing keypoints,
+visibility from the pose), per setting and outlier rate (default 0, 0.1, ..., 0.4, outliers
+uniform in the image), ``--streams`` streams each (default 3) of ``--duration`` seconds
+(default 12), stream j of a setting drawn from the seed SeedSequence([seed, code(setting),
+round(1000 rate), j]):
+- 1car_10hz, 1car_30hz: one car slot at 10 and 30 Hz; stream j drives
+  ('pass', 'turn', 'stop_and_go')[j % 3];
+- 3cars_10hz: three car slots at 10 Hz, 'mixed' (each car one of the three patterns);
+cars enter and leave (each slot's next car follows 1-4 s after the last left), the
+detections of a frame are in random order, and the input carries no persistent ids (the
+tracker associates by image distance).
+
+Per frame (:func:`run_stream`, the seam for the node-level version: it takes any callable
+Frame -> [DetectionOutcome]): :class:`InProcess` associates the frame's detections
+(shape_estimator.tracking.Trackers), solves each with the pipeline's solver (config/params.yaml
+as the node builds it, see bench_vs_pnp.shipped_pipeline_config) given its track's prediction
+as an extra hypothesis, and updates the track with the estimate. The baseline 'no hint'
+(setting 1car_10hz only) is the same without the prediction (tracks and fusion still run).
+
+Measured: solve time per detection (perf_counter around the solve) and per frame (the
+frame's association, solves and updates) against the frame period (does one core keep up
+with the real rate?); detections without an estimate (by reason); published estimates with a
+rotation error > 30 deg (and how many of them the published status flags: the solver's
+suspicion or the track's consistency check); identity switches
+(shape_estimator.tracking.identity_switches against the truth's track ids), over all cars
+and over the cars that never overlap another car in the image (bounding boxes of their
+visible keypoints' true images); the shape error (shape_estimator.evaluation.shape_error:
+mean keypoint distance, metres) of the single frames (median over all detections) against
+the fused shape of the car's track 1 s and 5 s after the car's first detection (median over
+the cars seen that long), and their ratio (target: at most 0.5).
+
+Not here yet (the lead's node-level part of the issue): background certification, playback
+at the real rate through the node, dropped frames, latency.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_streams.py [--streams 3] [--duration 12]
+        [--settings 1car_10hz,1car_30hz,3cars_10hz] [--rates 0,0.1,0.2,0.3,0.4] [--seed 16] [--quick]
+
+Writes bench/results/streams.json (--quick: 1 stream of 8 s per setting and rate,
+streams_quick.json).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as the Makefile's RUN_ENV (before numpy)
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+from bench.bench_node_rate import source_state  # noqa: E402
+from bench.bench_vs_pnp import (parse_list, shipped_models, shipped_node_parameters,  # noqa: E402
+                                shipped_pipeline_config, write_results)
+from bench.common import RESULTS_DIR, format_table, machine_info  # noqa: E402
+from shape_estimator.detections import Detection, Frame  # noqa: E402
+from shape_estimator.evaluation import shape_error  # noqa: E402
+from shape_estimator.perspective import CameraEstimate  # noqa: E402
+from shape_estimator.pipeline import EstimationPipeline  # noqa: E402
+from shape_estimator.problem import ProblemError  # noqa: E402
+from shape_estimator.rotations import rotation_angle_deg  # noqa: E402
+from shape_estimator.synth import StreamConfig, generate_stream  # noqa: E402
+from shape_estimator.tracking import TrackerConfig, Trackers, identity_switches  # noqa: E402
+
+SETTINGS = {
+    '1car_10hz': dict(cars=1, rate_hz=10.0),
+    '1car_30hz': dict(cars=1, rate_hz=30.0),
+    '3cars_10hz': dict(cars=3, rate_hz=10.0),
+}
+SETTING_CODES = {'1car_10hz': 1, '1car_30hz': 2, '3cars_10hz': 3}
+ONE_CAR_PATTERNS = ('pass', 'turn', 'stop_and_go')
+DEFAULT_RATES = (0.0, 0.1, 0.2, 0.3, 0.4)
+DEFAULT_SEED = 16
+DEFAULT_STREAMS, DEFAULT_DURATION_S = 3, 12.0
+QUICK_STREAMS, QUICK_DURATION_S = 1, 8.0
+BASELINE_SETTING = '1car_10hz'
+STREAM_OPTIONS = dict(camera='perspective', noise_px=1.0, missing_rate=0.0, outlier_region='image')
+CATASTROPHIC_DEG = 30.0
+FUSION_AGES_S = (1.0, 5.0)
+TARGETS = {'fused_over_single_max': 0.5, 'catastrophic_max_up_to_rate': 0.3, 'identity_switches_non_overlapping': 0}
+
+
+@dataclass(frozen=True)
+class DetectionOutcome:
+    """What the estimator said about one detection of a frame (the seam's output)."""
+
+    index: int                    # the detection's index in the Frame
+    track_id: int | None = None
+    track_state: str = ''
+    error: str = ''
+    rotation: np.ndarray | None = None
+    position: np.ndarray | None = None
+    coefficients: np.ndarray | None = None       # the frame's own (sum 1)
+    fused_coefficients: np.ndarray | None = None
+    suspect: str = ''             # the solver's
+    status: str = ''              # the track's consistency check
+    solve_ms: float = float('nan')
+    hinted: bool = False
+    source: str = ''
+
+
+class InProcess:
+    """Frame -> [DetectionOutcome]: association, a solve per detection with its track's
+    prediction as an extra hypothesis (``hint``), the track's update; all in this process.
+
+    The solve is the pipeline's (weights_for, the category's CameraShapeSharp, the result's
+    checks) with the hypothesis added: EstimationPipeline.process_detection takes none yet."""
+
+    def __init__(self, pipeline: EstimationPipeline, trackers: Trackers, hint: bool = True):
+        self.pipeline, self.trackers, self.hint = pipeline, trackers, hint
+
+    def solve(self, detection: Detection, hypotheses) -> tuple[CameraEstimate | None, str, float]:
+        try:
+            keypoints, weights = self.pipeline.weights_for(detection)
+        except ProblemError as error:
+            return None, str(error), 0.0
+        start = time.perf_counter()
+        try:
+            estimate = self.pipeline.solver_for(detection.category).solve(keypoints, weights, hypotheses=hypotheses)
+        except ProblemError as error:
+            return None, f'rejected: {error}', (time.perf_counter() - start) * 1e3
+        except Exception as error:       # as the pipeline: a solver failure is an error result
+            return None, f'failed: {type(error).__name__}: {error}', (time.perf_counter() - start) * 1e3
+        return estimate, '', (time.perf_counter() - start) * 1e3
+
+    def __call__(self, frame: Frame) -> list:
+        outcomes = []
+        for detection, track in self.trackers.associate(frame.stamp_ns, frame.detections):
+            hypothesis = track.prediction(frame.stamp_ns) if (track is not None and self.hint) else None
+            estimate, error, solve_ms = self.solve(detection, [hypothesis] if hypothesis is not None else [])
+            if track is None:
+                outcomes.append(DetectionOutcome(detection.index, error=error or 'not tracked', solve_ms=solve_ms))
+                continue
+            update = self.trackers.update(track, frame.stamp_ns, estimate)
+            if estimate is None:
+                outcomes.append(DetectionOutcome(detection.index, track.track_id, track.state, error=error,
+                                                 solve_ms=solve_ms, fused_coefficients=update.fused_coefficients))
+                continue
+            outcomes.append(DetectionOutcome(
+                detection.index, track.track_id, track.state, rotation=estimate.rotation, position=estimate.position,
+                coefficients=estimate.coefficients, fused_coefficients=update.fused_coefficients,
+                suspect=estimate.suspect, status=update.status, solve_ms=solve_ms, hinted=hypothesis is not None,
+                source=estimate.source))
+        return outcomes
+
+
+def stream_frame(frame, category: str, stamp_ns: int) -> Frame:
+    """The Frame the node would build from the stream's message (detection index = its id)."""
+    return Frame(stamp_ns, 'camera_optical_frame',
+                 [Detection.create(category, d.keypoints, d.weights, d.detection_id) for d in frame.detections])
+
+
+def run_stream(stream, process, category: str = 'car') -> tuple[list, list]:
+    """Every frame of ``stream`` through ``process`` (Frame -> [DetectionOutcome]) in order;
+    returns (per-detection records joined with the truth, per-frame records)."""
+    shapes = stream.basis
+    first_seen = {}
+    records, frames = [], []
+    for frame in stream.frames:
+        stamp_ns = int(round(frame.time_s * 1e9))
+        message = stream_frame(frame, category, stamp_ns)
+        start = time.perf_counter()
+        outcomes = process(message)
+        frame_ms = (time.perf_counter() - start) * 1e3
+        solves_ms = sum(o.solve_ms for o in outcomes if np.isfinite(o.solve_ms))
+        frames.append({'frame': frame.index, 'time_s': frame.time_s, 'detections': len(frame.detections),
+                       'process_ms': frame_ms, 'other_ms': frame_ms - solves_ms})
+        by_index = {outcome.index: outcome for outcome in outcomes}
+        for item in frame.detections:
+            outcome = by_index.get(item.detection_id)
+            truth = item.truth
+            first_seen.setdefault(item.track_id, frame.time_s)
+            record = {'frame': frame.index, 'time_s': frame.time_s, 'truth_id': item.track_id,
+                      'age_s': frame.time_s - first_seen[item.track_id], 'depth_m': float(truth.position[2]),
+                      'mean_shape_error_m': shape_error(np.ones(len(shapes)), truth.metric_coefficients, shapes),
+                      'observed': int(np.count_nonzero(item.observed)), 'true_inliers': int(np.count_nonzero(truth.inliers)),
+                      'track_id': None, 'error': 'no outcome', 'rotation_error_deg': float('inf'),
+                      'shape_error_m': float('nan'), 'fused_shape_error_m': float('nan'), 'solve_ms': float('nan'),
+                      'suspect': '', 'status': '', 'hinted': False, 'source': ''}
+            if outcome is not None:
+                record.update(track_id=outcome.track_id, error=outcome.error, solve_ms=outcome.solve_ms,
+                              suspect=outcome.suspect, status=outcome.status, hinted=outcome.hinted,
+                              source=outcome.source)
+                if outcome.rotation is not None:
+                    record['rotation_error_deg'] = rotation_angle_deg(outcome.rotation, truth.rotation)
+                    record['shape_error_m'] = shape_error(outcome.coefficients, truth.metric_coefficients, shapes)
+                if outcome.fused_coefficients is not None:
+                    record['fused_shape_error_m'] = shape_error(outcome.fused_coefficients, truth.metric_coefficients,
+                                                                shapes)
+            records.append(record)
+    return records, frames
+
+
+def overlapping_cars(stream) -> set:
+    """Track ids of the cars whose visible keypoints' true image boxes intersect another car's
+    in some frame."""
+    intrinsics = stream.intrinsics
+    overlapping = set()
+    for frame in stream.frames:
+        boxes = []
+        for d in frame.detections:
+            truth = d.truth
+            image = intrinsics.project(truth.shape @ truth.rotation.T + truth.position)[d.visible]
+            boxes.append((d.track_id, image.min(axis=0), image.max(axis=0)))
+        for i, (a, low_a, high_a) in enumerate(boxes):
+            for b, low_b, high_b in boxes[i + 1:]:
+                if np.all(low_a < high_b) and np.all(low_b < high_a):
+                    overlapping |= {a, b}
+    return overlapping
+
+
+def percentile(values, q):
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.percentile(values, q)) if values else float('nan')
+
+
+def fused_at(records, age_s: float, period_s: float) -> list:
+    """Per car seen at least ``age_s``: (the fused shape error of its first detection at that
+    age, the median single-frame shape error of its detections up to then)."""
+    chosen = {}
+    for record in records:
+        if age_s - 1e-9 <= record['age_s'] < age_s + period_s - 1e-9 and record['truth_id'] not in chosen:
+            chosen[record['truth_id']] = record['fused_shape_error_m']
+    result = []
+    for car, fused in chosen.items():
+        single = percentile([r['shape_error_m'] for r in records
+                             if r['truth_id'] == car and r['age_s'] < age_s + period_s - 1e-9], 50)
+        result.append((fused, single))
+    return result
+
+
+def summarize(streams: list) -> dict:
+    """Aggregate of several streams' records (each: records, frames, overlapping, rate_hz, duration_s)."""
+    records = [r for s in streams for r in s['records']]
+    frames = [f for s in streams for f in s['frames']]
+    solved = [r for r in records if np.isfinite(r['rotation_error_deg'])]
+    catastrophic = [r for r in solved if r['rotation_error_deg'] > CATASTROPHIC_DEG]
+    flagged = [r for r in catastrophic if r['suspect'] or r['status']]
+    messages = {}
+    for r in records:
+        if not np.isfinite(r['rotation_error_deg']):
+            messages[r['error'][:100]] = messages.get(r['error'][:100], 0) + 1
+    switches = {'all': 0, 'non_overlapping': 0, 'merges': 0, 'cars': 0, 'cars_non_overlapping': 0}
+    fused = {age: [] for age in FUSION_AGES_S}
+    for s in streams:
+        triples = [(r['frame'], r['truth_id'], r['track_id']) for r in s['records']]
+        result = identity_switches(triples)
+        quiet = [(f, t, k) for f, t, k in triples if t not in s['overlapping']]
+        switches['all'] += result['switches']
+        switches['merges'] += result['merges']
+        switches['non_overlapping'] += identity_switches(quiet)['switches']
+        switches['cars'] += len({t for _, t, _ in triples})
+        switches['cars_non_overlapping'] += len({t for _, t, _ in quiet})
+        for age in FUSION_AGES_S:
+            fused[age] += fused_at(s['records'], age, 1.0 / s['rate_hz'])
+    single = percentile([r['shape_error_m'] for r in records], 50)
+    periods = {s['rate_hz'] for s in streams}
+    period_ms = 1e3 / min(periods)
+    busy_s = sum(f['process_ms'] for f in frames) / 1e3
+    duration_s = sum(s['duration_s'] for s in streams)
+    shape = {'single_median_m': single}
+    shape['mean_shape_median_m'] = percentile([r['mean_shape_error_m'] for r in records], 50)
+    for age in FUSION_AGES_S:
+        pairs = [(f, g) for f, g in fused[age] if np.isfinite(f) and np.isfinite(g) and g > 0]
+        median = float(np.median([f for f, _ in pairs])) if pairs else float('nan')
+        shape[f'fused_{age:g}s_median_m'] = median
+        shape[f'fused_{age:g}s_over_single'] = median / single if single > 0 else float('nan')
+        shape[f'fused_{age:g}s_over_own_single_per_car'] = (float(np.median([f / g for f, g in pairs]))
+                                                           if pairs else float('nan'))
+        shape[f'cars_{age:g}s'] = len(pairs)
+    return {
+        'frames': len(frames), 'detections': len(records), 'solved': len(solved),
+        'errors': len(records) - len(solved), 'error_messages': messages,
+        'solve_ms': {'median': percentile([r['solve_ms'] for r in records], 50),
+                     'p90': percentile([r['solve_ms'] for r in records], 90),
+                     'p99': percentile([r['solve_ms'] for r in records], 99),
+                     'max': percentile([r['solve_ms'] for r in records], 100)},
+        'frame_ms': {'median': percentile([f['process_ms'] for f in frames], 50),
+                     'p99': percentile([f['process_ms'] for f in frames], 99),
+                     'max': percentile([f['process_ms'] for f in frames], 100)},
+        'other_ms': {'median': percentile([f['other_ms'] for f in frames if f['detections']], 50),
+                     'p99': percentile([f['other_ms'] for f in frames if f['detections']], 99)},
+        'period_ms': period_ms,
+        'frames_within_period': float(np.mean([f['process_ms'] <= period_ms for f in frames])) if frames else float('nan'),
+        'core_load': busy_s / duration_s if duration_s > 0 else float('nan'),
+        'catastrophic': len(catastrophic), 'catastrophic_flagged': len(flagged),
+        'catastrophic_rate': len(catastrophic) / len(records) if records else float('nan'),
+        'rotation_median_deg': percentile([r['rotation_error_deg'] for r in records], 50),
+        'inconsistent_flags': sum(1 for r in records if r['status']),
+        'hinted_share': float(np.mean([r['hinted'] for r in records])) if records else float('nan'),
+        'identity': switches,
+        'shape': shape,
+    }
+
+
+def draw_stream(model, setting: str, rate: float, index: int, seed: int, duration_s: float):
+    options = SETTINGS[setting]
+    trajectory = ONE_CAR_PATTERNS[index % len(ONE_CAR_PATTERNS)] if options['cars'] == 1 else 'mixed'
+    config = StreamConfig(trajectory=trajectory, duration_s=duration_s, outlier_rate=rate, **options, **STREAM_OPTIONS)
+    sequence = np.random.SeedSequence([seed, SETTING_CODES[setting], int(round(rate * 1000)), index])
+    return generate_stream(model, config, int(sequence.generate_state(1)[0] & 0x7FFFFFFF))
+
+
+def run_setting(setting, rates, streams: int, duration_s: float, seed: int, model, pipeline, category,
+                hint: bool = True) -> dict:
+    by_rate = {}
+    for rate in rates:
+        runs = []
+        for index in range(streams):
+            stream = draw_stream(model, setting, rate, index, seed, duration_s)
+            trackers = Trackers({category: model}, pipeline.config.intrinsics, TrackerConfig())
+            records, frames = run_stream(stream, InProcess(pipeline, trackers, hint=hint), category)
+            runs.append({'records': records, 'frames': frames, 'overlapping': overlapping_cars(stream),
+                         'rate_hz': stream.config.rate_hz, 'duration_s': len(stream.frames) / stream.config.rate_hz,
+                         'trajectory': stream.config.trajectory, 'seed': stream.seed, 'cars': len(stream.cars)})
+        summary = summarize(runs)
+        summary['streams'] = [{'trajectory': r['trajectory'], 'seed': r['seed'], 'cars': r['cars'],
+                               **{k: v for k, v in summarize([r]).items() if k in ('catastrophic', 'identity', 'shape')}}
+                              for r in runs]
+        by_rate[rate] = summary
+        print(f'    {setting}{"" if hint else " (no hint)"} at {rate:g}: {summary["detections"]} detections, '
+              f'solve {summary["solve_ms"]["median"]:.1f} ms median', flush=True)
+    return by_rate
+
+
+def _f(value, digits=3):
+    return '-' if value is None or not np.isfinite(value) else f'{value:.{digits}f}'
+
+
+def format_results(results: dict) -> str:
+    header = ['setting', 'out', 'dets', 'err', 'solve ms 50/99', 'track ms 50/99', 'frame ms 99', 'in period', 'load', 'rot>30 (flag)',
+              'IDSW quiet/all', 'mean m', 'single m', 'fused 1s', 'fused 5s', 'ratio 1s/5s', 'per car 1s/5s']
+    rows = []
+    for name, by_rate in results.items():
+        for rate, s in by_rate.items():
+            shape = s['shape']
+            rows.append([name, f'{rate:g}', str(s['detections']), str(s['errors']),
+                         f'{_f(s["solve_ms"]["median"], 1)}/{_f(s["solve_ms"]["p99"], 1)}',
+                         f'{_f(s["other_ms"]["median"], 1)}/{_f(s["other_ms"]["p99"], 1)}',
+                         _f(s['frame_ms']['p99'], 1), f'{100 * s["frames_within_period"]:.0f} %',
+                         _f(s['core_load'], 2), f'{s["catastrophic"]} ({s["catastrophic_flagged"]})',
+                         f'{s["identity"]["non_overlapping"]}/{s["identity"]["all"]}',
+                         _f(shape['mean_shape_median_m']), _f(shape['single_median_m']),
+                         _f(shape['fused_1s_median_m']), _f(shape['fused_5s_median_m']),
+                         f'{_f(shape["fused_1s_over_single"], 2)}/{_f(shape["fused_5s_over_single"], 2)}',
+                         f'{_f(shape["fused_1s_over_own_single_per_car"], 2)}/'
+                         f'{_f(shape["fused_5s_over_own_single_per_car"], 2)}'])
+    return format_table(header, rows)
+
+
+def check_targets(results: dict) -> list:
+    lines = []
+    for name, by_rate in results.items():
+        if name.endswith('(no hint)'):
+            continue
+        for rate, s in by_rate.items():
+            problems = []
+            for age in FUSION_AGES_S:
+                ratio = s['shape'][f'fused_{age:g}s_over_single']
+                if not ratio <= TARGETS['fused_over_single_max']:
+                    problems.append(f'fused/single after {age:g} s {_f(ratio, 2)} > {TARGETS["fused_over_single_max"]}')
+            if rate <= TARGETS['catastrophic_max_up_to_rate'] + 1e-9 and s['catastrophic']:
+                problems.append(f'{s["catastrophic"]} rotation errors > {CATASTROPHIC_DEG:g} deg')
+            if s['identity']['non_overlapping'] > TARGETS['identity_switches_non_overlapping']:
+                problems.append(f'{s["identity"]["non_overlapping"]} identity switches of non-overlapping cars')
+            if s['frames_within_period'] < 1.0:
+                problems.append(f'{100 * (1 - s["frames_within_period"]):.1f} % of frames took longer than the period')
+            lines.append(f'  {name} at {rate:g}: ' + ('OK' if not problems else 'WARN ' + '; '.join(problems)))
+    return lines
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--streams', type=int, default=None, help=f'streams per setting and rate (default {DEFAULT_STREAMS})')
+    parser.add_argument('--duration', type=float, default=None, help=f'seconds per stream (default {DEFAULT_DURATION_S:g})')
+    parser.add_argument('--settings', default=','.join(SETTINGS), help=f'comma-separated subset of {",".join(SETTINGS)}')
+    parser.add_argument('--rates', default=','.join(f'{r:g}' for r in DEFAULT_RATES), help='outlier rates')
+    parser.add_argument('--seed', type=int, default=DEFAULT_SEED)
+    parser.add_argument('--no-baseline', action='store_true', help=f'skip the {BASELINE_SETTING} run without hints')
+    parser.add_argument('--quick', action='store_true',
+                        help=f'{QUICK_STREAMS} stream of {QUICK_DURATION_S:g} s per setting and rate, streams_quick.json')
+    parser.add_argument('--json', default=None, help='output path (default bench/results/streams[_quick].json)')
+    args = parser.parse_args(argv)
+    streams = args.streams if args.streams is not None else QUICK_STREAMS if args.quick else DEFAULT_STREAMS
+    duration = args.duration if args.duration is not None else QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S
+    settings = parse_list(args.settings, str, 'settings')
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown:
+        raise SystemExit(f'--settings: unknown {", ".join(unknown)}; choose from {", ".join(SETTINGS)}')
+    rates = parse_list(args.rates, float, 'rates')
+    if any(not 0 <= r < 1 for r in rates) or streams < 1 or not duration > 0:
+        raise SystemExit('--rates must be in [0, 1), --streams >= 1, --duration > 0')
+    path = Path(args.json) if args.json else RESULTS_DIR / ('streams_quick.json' if args.quick else 'streams.json')
+
+    load_before = os.getloadavg()
+    started = time.perf_counter()
+    values, ignored = shipped_node_parameters()
+    models = shipped_models(values)
+    category = values['default_category']
+    model = models[category]
+    intrinsics = StreamConfig(**STREAM_OPTIONS).intrinsics
+    pipeline = EstimationPipeline(models, shipped_pipeline_config(values, intrinsics))
+    warm = draw_stream(model, '1car_10hz', 0.2, 10_000, args.seed, 1.0)      # not measured
+    run_stream(warm, InProcess(pipeline, Trackers({category: model}, intrinsics)), category)
+    config = pipeline.config
+    print(f'pipeline: {config.solver}, noise bound {config.noise_bound:g} px, certify_evaluations '
+          f'{config.certify_evaluations} (config/params.yaml); {streams} streams of {duration:g} s per setting and '
+          f'rate, seed {args.seed}', flush=True)
+    results = {}
+    for setting in settings:
+        results[setting] = run_setting(setting, rates, streams, duration, args.seed, model, pipeline, category)
+        if setting == BASELINE_SETTING and not args.no_baseline:
+            results[f'{setting} (no hint)'] = run_setting(setting, rates, streams, duration, args.seed, model,
+                                                          pipeline, category, hint=False)
+    load_after = os.getloadavg()
+    print()
+    print(format_results(results))
+    print('out: outlier rate; err: detections without an estimate (rejected or a solver failure); solve ms: per\n'
+          'detection, median/p99; track ms: a frame\'s association and track updates (the frame without its solves),\n'
+          'median/p99 of frames with detections; frame ms 99: association + solves + updates of a frame, p99; in period: frames\n'
+          'done within 1/rate; load: busy time / stream time on this core; rot>30: published estimates with a\n'
+          'rotation error > 30 deg (flagged by the solver\'s suspicion or the track check); IDSW: identity switches\n'
+          'of the cars that never overlap another in the image / of all; mean: median shape error of the mean\n'
+          'shape (the prior\'s centre), m; single: median single-frame shape error, m; fused 1s/5s: median over cars\n'
+          'of the track\'s fused shape error 1 s / 5 s after the car\'s first detection, m; ratio: fused / single;\n'
+          'per car: median over cars of fused / that car\'s own single-frame median up to then.')
+    print('\nTargets (this in-process version; the node-level ones come with the node):')
+    print('\n'.join(check_targets(results)))
+    errors = {}
+    for by_rate in results.values():
+        for summary in by_rate.values():
+            for message, count in summary['error_messages'].items():
+                errors[message] = errors.get(message, 0) + count
+    if errors:
+        print('\nDetections without an estimate, by reason:')
+        for message, count in sorted(errors.items(), key=lambda item: -item[1]):
+            print(f'  {count:5d}  {message}')
+    report = {
+        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
+        'source': source_state(), 'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
+        'load_average': {'before': list(load_before), 'after': list(load_after)},
+        'wall_s': time.perf_counter() - started, 'quick': args.quick, 'streams_per_rate': streams,
+        'duration_s': duration, 'seed': args.seed, 'rates': rates,
+        'seeds': 'stream j of setting S at rate r: generate_stream(seed = SeedSequence([seed, code(S), round(1000 r), '
+                 'j]).generate_state(1)[0] & 0x7fffffff)',
+        'setting_codes': SETTING_CODES, 'settings': SETTINGS, 'stream_options': STREAM_OPTIONS,
+        'one_car_patterns': ONE_CAR_PATTERNS,
+        'tracker': {k: v for k, v in vars(TrackerConfig()).items()},
+        'pipeline': {'config': {k: v for k, v in vars(config).items() if k != 'intrinsics'},
+                     'intrinsics': vars(config.intrinsics), 'ignored_parameters': ignored,
+                     'timing': 'perf_counter around CameraShapeSharp.solve (solve_ms) and around the whole frame '
+                               '(association, solves, updates: process_ms)'},
+        'metrics': {'catastrophic_deg': CATASTROPHIC_DEG, 'fusion_ages_s': FUSION_AGES_S,
+                    'shape_error': 'shape_estimator.evaluation.shape_error (mean keypoint distance, m)',
+                    'identity_switches': 'shape_estimator.tracking.identity_switches on (frame, truth track id, '
+                                         'track id); non-overlapping: cars whose visible keypoints\' true image '
+                                         'boxes never intersect another car\'s'},
+        'targets': TARGETS,
+        'results': {name: {f'{rate:g}': summary for rate, summary in by_rate.items()} for name, by_rate in results.items()},
+    }
+    written = write_results(path, report)
+    print(f'\nwrote {written} ({time.perf_counter() - started:.0f} s)')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,745 @@
+"""Object tracks over a camera stream: association, a constant-velocity prediction, the
+consistency check against it, and the shape fused over the track (issue 16). Pure numpy and
+scipy, no ROS: the node keeps one :class:`Trackers` (a :class:`Tracker` per category) in its
+own process; the solves run elsewhere and come back in frame order.
+
+The cycle per frame (stamps in nanoseconds, as :class:`shape_estimator.detections.Frame`):
+
+1. ``pairs = trackers.associate(stamp_ns, frame.detections)``: a (detection, track) pair per
+   detection, in input order (track None for a detection that cannot be tracked: rejected by
+   the input adapter, an unknown category, a keypoint count that is not the model's, fewer
+   than ``min_keypoints`` visible). Cheap: no solve. Unmatched detections start tentative
+   tracks; tracks without a detection count a miss.
+2. For each pair with a track: ``track.prediction(stamp_ns)`` is a
+   :class:`shape_estimator.perspective.Hypothesis` (None before the track's first estimate)
+   to pass to ``CameraShapeSharp.solve(keypoints, weights, hypotheses=[...])``: the solver
+   refines it (and its reflection twin) with its own hypotheses and keeps the lowest robust
+   cost on the frame's own data, so the prediction wins only where the frame agrees.
+3. When the estimate is back: ``update = trackers.update(track, stamp_ns, estimate)``
+   (``estimate`` None when the solve failed). ``update.status`` is '' or why the estimate
+   disagrees with the track's prediction (for the WARN status); ``update.fused_coefficients``
+   is the track's shape to publish with the estimate.
+
+Several frames may be in flight: association at frame k + 1 runs before the estimate of
+frame k is back; the prediction then extrapolates the last accepted pose over the longer
+interval.
+
+Association (:meth:`Tracker.associate`): with ``persistent_ids`` the detection's ``index`` (the
+PointCloud2 'detection' field) names its track; otherwise the Hungarian assignment
+(scipy.optimize.linear_sum_assignment) of the category's detections to its tracks on the
+median image distance between a detection's visible keypoints and the track's predicted
+keypoints (the track's shape projected at the predicted pose through the camera: the pinhole
+with intrinsics, weak perspective without; before the first estimate, the keypoints of the
+track's last detection), confirmed tracks first, then tentative ones, each pair within the
+gate max(gate_px, gate_fraction x the predicted image's bounding-box diagonal), grown by
+(prediction horizon) / gate_growth_s of itself (twice that for a track without a pose yet).
+
+Track states (hysteresis): a new track is 'tentative'; it becomes 'confirmed' once it was
+matched in ``confirm_hits`` of its last ``confirm_window`` association rounds, and is deleted
+if it is still tentative ``confirm_window`` rounds after its creation or misses
+``max_misses`` rounds in a row; a confirmed track is deleted after ``max_misses`` consecutive
+misses; any track is deleted when a frame comes more than ``max_coast_s`` seconds after its
+last detection (frames dropped before association count no miss, but their time does).
+
+Prediction: constant velocity in the object's own frame (constant speed and turn rate: a car
+on a straight line or an arc) over the accepted poses of the last ``velocity_window_s`` (at
+most ``velocity_poses``): a least-squares line through the logarithms (twists) of the poses
+relative to the newest one, T_newest^-1 T_j, evaluated at the new stamp and composed with
+the newest pose; with one pose, that pose. Without intrinsics (weak perspective, where the
+position (t_u / s, t_v / s, 1 / s) is no rigid frame) lines through the positions and the
+rotations' logarithms instead.
+
+Consistency (:meth:`Track.consistency`): an estimate whose rotation is more than
+``max_rotation_deg`` from the prediction, or whose position is more than
+``max_position_fraction`` of the predicted distance from it, is inconsistent. Its pose does
+not enter the track's motion and its shape is not fused, unless ``adopt_after`` consecutive
+inconsistent estimates agree with each other (then the track re-starts its motion from them:
+the object really moved so, or the earlier poses were wrong).
+
+Shape fusion (:attr:`Track.fused_coefficients`): every CameraEstimate carries the
+Gauss-Newton model of its frame's data term in the coefficients with the pose marginalized,
+D_f(c_f + d) ~ D_f(c_f) + 2 g_f^T d + d^T H_f d (``shape_gradient``, ``shape_information``),
+and its prior weight lambda_f. The fused coefficients minimize
+
+    sum_f w_f [2 g_f^T (c - c_f) + (c - c_f)^T H_f (c - c_f)] + lambda |c - 1/K|^2
+
+over the simplex (c >= 0, sum c = 1; :func:`simplex_qp`, an exact active-set method), over the
+last ``fusion_window`` fused frames with the forgetting weights w_f = 2^(-age_f /
+fusion_half_life_s) (a bad frame does not stick forever). Frames whose estimate is suspect
+(CameraEstimate.suspect non-empty) or inconsistent with the track are not fused. The prior is
+counted once, with the weight the solver's rule gives (shape_prior sigma^2 / sigma_c^2,
+:func:`fused_prior_weight`) for the pixel noise sigma pooled over the fused frames: the
+frames share one shape, so its K - 1 unknowns come out of the whole track's redundancy, not
+each frame's (a frame's own estimate of sigma is inflated when its shape is weakly
+determined, and falls back to noise_bound / 3 when the frame has no redundancy: on car
+streams with 1 px noise the frames' lambda_f were 3 to 10 times the pooled one; measured
+offline on 32 cars of bench_streams' 1car_10hz and 3cars_10hz streams (8 s, 0, 20 and 40 %
+outliers), the fused shape error after 1 s, as a ratio to the car's single-frame median,
+had a median of 0.65 with the pooled weight against 0.74 with the median lambda_f, after 5 s
+0.52 against 0.56). Without ``shape_prior`` (None) the weight is the median of the frames'
+lambda_f.
+"""
+from __future__ import annotations
+
+import itertools
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.transform import Rotation
+
+from .camera import Intrinsics
+from .perspective import Hypothesis, ImageModel, metric_shape, perspective_residuals
+from .problem import ProblemError, validate_basis
+from .rotations import exp_so3, rotation_angle_deg
+
+TENTATIVE, CONFIRMED, DELETED = 'tentative', 'confirmed', 'deleted'
+# Cost of an assignment that the gate forbids (never chosen over a feasible one).
+_INFEASIBLE = 1e12
+# simplex_qp's relative ridge.
+RIDGE = 1e-10
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Settings of :class:`Tracker` (see the module docstring for what each does)."""
+
+    persistent_ids: bool = False      # the detection's index is a persistent object id
+    confirm_hits: int = 3             # M: matched in M of the last N rounds -> confirmed
+    confirm_window: int = 5           # N
+    max_misses: int = 5               # K: consecutive misses that delete a track
+    max_coast_s: float = 1.0          # seconds without a detection that delete a track
+    min_keypoints: int = 3            # fewer visible keypoints: the detection is not tracked
+    gate_px: float = 40.0             # smallest association gate (median keypoint distance, pixels)
+    gate_fraction: float = 0.3        # the gate's share of the predicted image's size (bbox diagonal)
+    gate_growth_s: float = 0.5        # the gate grows by itself per this much extrapolation
+    velocity_window_s: float = 0.5    # poses that enter the constant-velocity fit
+    velocity_poses: int = 8
+    max_rotation_deg: float = 30.0    # consistency: rotation from the prediction
+    max_position_fraction: float = 0.3  # consistency: position from the prediction / predicted distance
+    adopt_after: int = 2              # consecutive, mutually consistent inconsistent estimates adopted
+    fusion_window: int = 150          # fused frames kept per track
+    fusion_half_life_s: float = 10.0  # forgetting: a frame's weight halves with this age (inf: none)
+    shape_prior: float | None = 1.0   # the solver's shape_prior (None: the prior weight is the frames' median)
+
+    def validate(self) -> 'TrackerConfig':
+        for name in ('confirm_hits', 'confirm_window', 'max_misses', 'min_keypoints', 'velocity_poses',
+                     'adopt_after', 'fusion_window'):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, np.integer)) and value >= 1):
+                raise ProblemError(name, f'must be an integer >= 1, got {value!r}')
+        if self.confirm_hits > self.confirm_window:
+            raise ProblemError('confirm_hits', f'{self.confirm_hits} hits cannot happen within a window of '
+                               f'{self.confirm_window} rounds')
+        for name in ('max_coast_s', 'gate_px', 'gate_growth_s', 'velocity_window_s', 'max_rotation_deg', 'max_position_fraction',
+                     'fusion_half_life_s'):
+            value = getattr(self, name)
+            if not (value > 0):           # inf allowed
+                raise ProblemError(name, f'must be > 0, got {value!r}')
+        if self.shape_prior is not None and not (np.isfinite(self.shape_prior) and self.shape_prior >= 0):
+            raise ProblemError('shape_prior', f'must be >= 0 or None, got {self.shape_prior!r}')
+        if not (np.isfinite(self.gate_fraction) and self.gate_fraction >= 0):
+            raise ProblemError('gate_fraction', f'must be >= 0, got {self.gate_fraction!r}')
+        return self
+
+
+@dataclass(frozen=True)
+class FusionTerm:
+    """One frame's data term in the coefficients (see the module docstring); residual_sq:
+    the sum of its inliers' squared residuals (pixels^2) and inliers their count, for the
+    noise level pooled over the track (NaN and 0 when unknown)."""
+
+    stamp_s: float
+    coefficients: np.ndarray      # c_f (sum 1)
+    information: np.ndarray       # H_f (K, K)
+    gradient: np.ndarray          # g_f (K,)
+    prior_weight: float           # lambda_f
+    residual_sq: float = float('nan')
+    inliers: int = 0
+
+
+@dataclass(frozen=True)
+class TrackUpdate:
+    """What :meth:`Tracker.update` did with one estimate: ``status`` '' or why the estimate
+    disagrees with the track's prediction; ``fused``: its shape entered the fusion;
+    ``adopted``: its pose entered the track's motion; ``fused_coefficients``: the track's
+    fused shape after it (None before any frame was fused)."""
+
+    track_id: int
+    state: str
+    status: str
+    fused: bool
+    adopted: bool
+    fused_coefficients: np.ndarray | None
+
+
+def _skew(vector) -> np.ndarray:
+    x, y, z = vector
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def se3_exp(twist) -> tuple[np.ndarray, np.ndarray]:
+    """(R, p) = exp of the twist (phi, rho) (6,): R = exp([phi]_x), p = V(phi) rho."""
+    phi, rho = np.asarray(twist[:3], dtype=float), np.asarray(twist[3:], dtype=float)
+    theta = float(np.linalg.norm(phi))
+    skew = _skew(phi)
+    if theta < 1e-8:
+        return exp_so3(phi), rho + 0.5 * skew @ rho
+    V = (np.eye(3) + (1 - np.cos(theta)) / theta ** 2 * skew + (theta - np.sin(theta)) / theta ** 3 * skew @ skew)
+    return exp_so3(phi), V @ rho
+
+
+def se3_log(rotation, position) -> np.ndarray:
+    """The twist (phi, rho) (6,) with se3_exp(twist) = (rotation, position)."""
+    phi = Rotation.from_matrix(np.asarray(rotation)).as_rotvec()
+    theta = float(np.linalg.norm(phi))
+    skew = _skew(phi)
+    if theta < 1e-8:
+        inverse = np.eye(3) - 0.5 * skew + skew @ skew / 12.0
+    else:
+        inverse = (np.eye(3) - 0.5 * skew
+                   + (1 - theta * np.sin(theta) / (2 * (1 - np.cos(theta)))) / theta ** 2 * skew @ skew)
+    return np.concatenate([phi, inverse @ np.asarray(position, dtype=float)])
+
+
+def se3_log_many(rotations, positions) -> np.ndarray:
+    """se3_log of each (rotation, position) of (n, 3, 3) and (n, 3) arrays: (n, 6)."""
+    phi = Rotation.from_matrix(np.asarray(rotations)).as_rotvec()
+    theta = np.linalg.norm(phi, axis=1)
+    skew = np.zeros((len(phi), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    skew = skew - np.transpose(skew, (0, 2, 1))
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    coefficient = np.where(small, 1.0 / 12.0,
+                           (1 - safe * np.sin(safe) / (2 * (1 - np.cos(safe)))) / safe ** 2)
+    squared = skew @ skew
+    inverse = np.eye(3) - 0.5 * skew + coefficient[:, None, None] * squared
+    return np.hstack([phi, np.einsum('nij,nj->ni', inverse, np.asarray(positions, dtype=float))])
+
+
+def _seconds(stamp_ns) -> float:
+    return float(stamp_ns) * 1e-9
+
+
+def simplex_qp(quadratic, linear, start=None, max_iterations: int = 200) -> np.ndarray:
+    """argmin of c^T Q c + 2 b^T c over the simplex {c >= 0, sum c = 1} (Q symmetric positive
+    semidefinite; RIDGE times its mean diagonal is added, so that a direction of no curvature
+    ends at the first bound it meets), by the primal active-set method: the
+    equality-constrained minimum on the free coefficients (the KKT system), a step to the first
+    coefficient that would turn negative (which is then fixed at 0), and the most negative
+    multiplier of a fixed coefficient freed, until the KKT conditions hold. Exact up to
+    round-off; ``start``: a feasible point to begin from (default the centre)."""
+    Q = np.asarray(quadratic, dtype=float)
+    b = np.asarray(linear, dtype=float)
+    K = len(b)
+    if K == 1:
+        return np.ones(1)
+    scale = max(float(np.trace(Q)) / K, float(np.max(np.abs(b))), 1e-300)
+    Q = 0.5 * (Q + Q.T) / scale
+    Q = Q + RIDGE * np.eye(K)          # positive definite: an unbounded face ends at its first bound
+    b = b / scale
+    if start is None:
+        c = np.full(K, 1.0 / K)
+    else:
+        c = np.clip(np.asarray(start, dtype=float), 0.0, None)
+        c = c / c.sum() if c.sum() > 0 else np.full(K, 1.0 / K)
+    free = c > 0
+    tolerance = 1e-12
+    for _ in range(max_iterations):
+        index = np.flatnonzero(free)
+        n = len(index)
+        system = np.zeros((n + 1, n + 1))
+        system[:n, :n] = 2.0 * Q[np.ix_(index, index)]
+        system[:n, n] = -1.0
+        system[n, :n] = 1.0
+        rhs = np.concatenate([-2.0 * b[index], [1.0]])
+        try:
+            solution = np.linalg.solve(system, rhs)
+        except np.linalg.LinAlgError:
+            solution = np.linalg.lstsq(system, rhs, rcond=None)[0]
+        target, multiplier = solution[:n], solution[n]
+        if np.all(target >= -tolerance):
+            c = np.zeros(K)
+            c[index] = np.clip(target, 0.0, None)
+            c /= c.sum()
+            if n == K:
+                return c
+            slack = 2.0 * (Q @ c + b) - multiplier            # >= 0 on the fixed coefficients at the optimum
+            fixed = np.flatnonzero(~free)
+            worst = fixed[np.argmin(slack[fixed])]
+            if slack[worst] >= -1e-10 * max(1.0, abs(multiplier)):
+                return c
+            free[worst] = True
+            continue
+        current = c[index]
+        shrinking = target < current
+        blocked = shrinking & (target < 0)
+        ratios = current[blocked] / (current[blocked] - target[blocked])
+        step = float(np.min(ratios))
+        c[index] = current + step * (target - current)
+        c[index[np.argmin(np.where(blocked, np.abs(c[index]), np.inf))]] = 0.0
+        c = np.clip(c, 0.0, None)
+        free = c > tolerance
+        c[~free] = 0.0
+        c /= c.sum()
+    return c
+
+
+def coefficient_variance(num_shapes: int) -> float:
+    """sigma_c^2 of one coefficient drawn uniformly on the simplex (CameraShapeSharp's prior)."""
+    K = num_shapes
+    return (K - 1) / (K ** 2 * (K + 1.0)) if K > 1 else 1.0
+
+
+def fused_prior_weight(terms, num_shapes: int, shape_prior: float | None = None) -> float:
+    """The weight lambda of the prior, counted once over the frames: with ``shape_prior``
+    (the solver's), shape_prior sigma^2 / sigma_c^2 for the pixel noise sigma pooled over the
+    frames, sigma^2 = sum_f residual_sq_f / (sum_f (2 n_f - 6) - (K - 1)) (each frame's pose
+    and the one shape of the track); the median of the frames' lambda_f when the frames do not
+    say (no residuals, no redundancy) or without shape_prior."""
+    terms = list(terms)
+    median = float(np.median([term.prior_weight for term in terms]))
+    if shape_prior is None:
+        return median
+    known = [term for term in terms if np.isfinite(term.residual_sq) and term.inliers > 0]
+    if len(known) < len(terms):
+        return median
+    redundancy = sum(2 * term.inliers - 6 for term in known) - (num_shapes - 1)
+    if redundancy <= 0:
+        return median
+    noise_sq = sum(term.residual_sq for term in known) / redundancy
+    return float(shape_prior) * noise_sq / coefficient_variance(num_shapes)
+
+
+def fuse_shape(terms, num_shapes: int, half_life_s: float = np.inf, start=None,
+               shape_prior: float | None = None) -> np.ndarray | None:
+    """The fused coefficients of FusionTerms (see the module docstring; the prior's weight from
+    :func:`fused_prior_weight`), None without terms."""
+    terms = list(terms)
+    if not terms:
+        return None
+    newest = max(term.stamp_s for term in terms)
+    mean = np.full(num_shapes, 1.0 / num_shapes)
+    prior = fused_prior_weight(terms, num_shapes, shape_prior)
+    stamps = np.array([term.stamp_s for term in terms])
+    weights = 0.5 ** ((newest - stamps) / half_life_s) if np.isfinite(half_life_s) else np.ones(len(terms))
+    information = np.array([term.information for term in terms])
+    linearized = (np.array([term.gradient for term in terms])
+                  - np.einsum('fij,fj->fi', information, np.array([term.coefficients for term in terms])))
+    quadratic = prior * np.eye(num_shapes) + np.tensordot(weights, information, axes=1)
+    linear = -prior * mean + weights @ linearized
+    return simplex_qp(quadratic, linear, start=start)
+
+
+class Track:
+    """One tracked object (see the module docstring). Read its fields; the Tracker changes them."""
+
+    def __init__(self, track_id: int, tracker: 'Tracker', stamp_ns, detection, key=None):
+        config = tracker.config
+        self.track_id = int(track_id)
+        self.category = tracker.category
+        self.key = key                                   # the persistent id, with persistent_ids
+        self.state = TENTATIVE
+        self.created_ns = stamp_ns
+        self.rounds = 0                                  # association rounds since creation
+        self.hits = deque([True], maxlen=config.confirm_window)
+        self.misses = 0
+        self.last_seen_ns = stamp_ns
+        self.last_keypoints = np.asarray(detection.keypoints, dtype=float)
+        self.last_visible = detection.visible.copy()
+        self.poses = deque(maxlen=config.velocity_poses)  # (stamp_s, rotation, position), accepted
+        self.pending = []                                # consecutive inconsistent (stamp_s, rotation, position)
+        self.coefficients = None                         # the last accepted estimate's
+        self.terms = deque(maxlen=config.fusion_window)
+        self.updates = 0
+        self.estimates = 0
+        self._fused = None
+        self._fused_valid = False
+        self._motion_cache = None
+        self._tracker = tracker
+
+    def __repr__(self) -> str:
+        return f'Track({self.track_id}, {self.category}, {self.state}, {len(self.poses)} poses, {len(self.terms)} fused)'
+
+    @property
+    def confirmed(self) -> bool:
+        return self.state == CONFIRMED
+
+    @property
+    def alive(self) -> bool:
+        return self.state != DELETED
+
+    @property
+    def pose_stamp_s(self) -> float | None:
+        return self.poses[-1][0] if self.poses else None
+
+    @property
+    def rotation(self) -> np.ndarray | None:
+        return self.poses[-1][1] if self.poses else None
+
+    @property
+    def position(self) -> np.ndarray | None:
+        return self.poses[-1][2] if self.poses else None
+
+    @property
+    def fused_coefficients(self) -> np.ndarray | None:
+        """The shape fused over the track's frames (None before one was fused)."""
+        if not self._fused_valid:
+            config = self._tracker.config
+            self._fused = fuse_shape(self.terms, self._tracker.num_shapes, config.fusion_half_life_s,
+                                     start=self._fused, shape_prior=config.shape_prior)
+            self._fused_valid = True
+        return None if self._fused is None else self._fused.copy()
+
+    @property
+    def shape_coefficients(self) -> np.ndarray | None:
+        """The best shape the track has: fused, else the last accepted estimate's."""
+        fused = self.fused_coefficients
+        return fused if fused is not None else self.coefficients
+
+    # ------------------------------------------------------------------ prediction
+    def predicted_pose(self, stamp_ns) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rotation, position) at ``stamp_ns`` by constant velocity, None before the first estimate."""
+        if not self.poses:
+            return None
+        newest_s, newest_rotation, newest_position = self.poses[-1]
+        fit = self._motion()
+        if fit is None:
+            return newest_rotation.copy(), newest_position.copy()
+        twist = fit[0] + (_seconds(stamp_ns) - newest_s) * fit[1]
+        if self._tracker.image.weak:
+            return newest_rotation @ exp_so3(twist[:3]), twist[3:]
+        rotation, offset = se3_exp(twist)
+        return newest_rotation @ rotation, newest_position + newest_rotation @ offset
+
+    def _motion(self):
+        """The least-squares line (intercept, slope) (2, 6) through the window's poses relative
+        to the newest (see the module docstring), None with fewer than two; cached until the
+        poses change."""
+        key = (len(self.poses), self.poses[-1][0], id(self.poses[-1][1]))
+        if self._motion_cache is not None and self._motion_cache[0] == key:
+            return self._motion_cache[1]
+        newest_s, newest_rotation, newest_position = self.poses[-1]
+        window = [pose for pose in self.poses if newest_s - pose[0] <= self._tracker.config.velocity_window_s]
+        fit = None
+        if len(window) >= 2:
+            times = np.array([pose[0] - newest_s for pose in window])
+            design = np.column_stack([np.ones(len(times)), times])
+            relative = np.einsum('ji,njk->nik', newest_rotation, np.array([pose[1] for pose in window]))
+            offsets = (np.array([pose[2] for pose in window]) - newest_position) @ newest_rotation
+            if self._tracker.image.weak:
+                # Weak perspective: (t_u / s, t_v / s, 1 / s) is no rigid frame; lines through the
+                # positions and the rotations' logarithms (model frame).
+                logs = np.hstack([Rotation.from_matrix(relative).as_rotvec(),
+                                  np.array([pose[2] for pose in window])])
+            else:
+                # The pose relative to the newest, in the object's frame: constant body velocity
+                # (speed and turn rate: a car on a line or an arc) makes its logarithm linear in t.
+                logs = se3_log_many(relative, offsets)
+            fit = np.linalg.lstsq(design, logs, rcond=None)[0]
+        self._motion_cache = (key, fit)
+        return fit
+
+    def prediction(self, stamp_ns) -> Hypothesis | None:
+        """The solver's extra start at ``stamp_ns``: the predicted pose with the track's shape."""
+        pose = self.predicted_pose(stamp_ns)
+        if pose is None:
+            return None
+        return Hypothesis(f'track {self.track_id} prediction', pose[0], pose[1], self.shape_coefficients)
+
+    def predicted_keypoints(self, stamp_ns) -> np.ndarray:
+        """(N, 2) pixels where the track expects its keypoints at ``stamp_ns`` (NaN behind the
+        camera): its shape at the predicted pose through the camera; before the first
+        estimate, the keypoints of its last detection (NaN where not visible)."""
+        pose = self.predicted_pose(stamp_ns)
+        if pose is None:
+            return np.where(self.last_visible[:, None], self.last_keypoints, np.nan)
+        shape = metric_shape(self._tracker.basis, self.shape_coefficients)
+        pixels = perspective_residuals(pose[0], pose[1], shape, np.zeros((len(shape), 2)), self._tracker.image)
+        pixels[~np.all(np.isfinite(pixels), axis=1)] = np.nan
+        return pixels
+
+    def consistency(self, stamp_ns, estimate) -> str:
+        """'' when ``estimate`` (rotation, position) agrees with the prediction at ``stamp_ns``
+        (or there is none), else why not."""
+        pose = self.predicted_pose(stamp_ns)
+        if pose is None:
+            return ''
+        config = self._tracker.config
+        angle = rotation_angle_deg(estimate.rotation, pose[0])
+        if angle > config.max_rotation_deg:
+            return f'rotation {angle:.0f} deg from the prediction of track {self.track_id}'
+        distance = float(np.linalg.norm(np.asarray(estimate.position) - pose[1]))
+        reference = float(np.linalg.norm(pose[1]))
+        if distance > config.max_position_fraction * reference:
+            return (f'position {distance:.3g} from the prediction of track {self.track_id} '
+                    f'({100 * distance / reference:.0f} % of its distance)')
+        return ''
+
+
+class Tracker:
+    """The tracks of one category (see the module docstring).
+
+    ``basis`` (K, N, 3) or a BasisModel: the category's model; ``intrinsics``: the camera
+    (None: weak perspective, the convention of CameraShapeSharp without intrinsics: positions
+    (t_u / s, t_v / s, 1 / s)); ``ids``: an iterator of track ids (shared between the
+    categories' trackers so that ids are unique)."""
+
+    def __init__(self, category: str, basis, intrinsics: Intrinsics | None = None,
+                 config: TrackerConfig | None = None, ids=None):
+        self.category = str(category)
+        self.basis = validate_basis(getattr(basis, 'shapes', basis))
+        self.num_shapes, self.num_keypoints = self.basis.shape[:2]
+        self.config = (config or TrackerConfig()).validate()
+        self.intrinsics = intrinsics
+        self._ids = ids if ids is not None else itertools.count()
+        self.tracks = []                      # alive tracks, in creation order
+        self._by_key = {}
+
+    @property
+    def intrinsics(self) -> Intrinsics | None:
+        return self._intrinsics
+
+    @intrinsics.setter
+    def intrinsics(self, intrinsics: Intrinsics | None) -> None:
+        """Set when the camera becomes known (e.g. the first CameraInfo); tracks keep their poses."""
+        self._intrinsics = intrinsics
+        self.image = ImageModel(intrinsics) if intrinsics is not None else ImageModel.weak_perspective()
+
+    @property
+    def confirmed_tracks(self) -> list:
+        return [track for track in self.tracks if track.confirmed]
+
+    def track(self, track_id: int) -> Track | None:
+        return next((track for track in self.tracks if track.track_id == track_id), None)
+
+    # ------------------------------------------------------------------ association
+    def trackable(self, detection) -> bool:
+        return (not detection.rejection and detection.category == self.category
+                and detection.num_keypoints == self.num_keypoints
+                and int(np.count_nonzero(self._visible(detection))) >= self.config.min_keypoints)
+
+    @staticmethod
+    def _visible(detection) -> np.ndarray:
+        return detection.visible & np.all(np.isfinite(detection.keypoints), axis=1)
+
+    def associate(self, stamp_ns, detections) -> list:
+        """[(detection, track or None)] in input order, for the detections of this category
+        at ``stamp_ns`` (call it for every frame, also with none, so that tracks count their
+        misses). Detections that cannot be tracked get None."""
+        detections = list(detections)
+        pairs = [None] * len(detections)
+        stamp_s = _seconds(stamp_ns)
+        for track in self.tracks:                  # too long without a detection (dropped frames)
+            if stamp_s - _seconds(track.last_seen_ns) > self.config.max_coast_s:
+                track.state = DELETED
+        self._forget_deleted()
+        usable = [i for i, detection in enumerate(detections) if self.trackable(detection)]
+        matched = {}
+        if self.config.persistent_ids:
+            for i in usable:
+                track = self._by_key.get(detections[i].index)
+                if track is not None and track.alive:
+                    matched[i] = track
+        else:
+            remaining = list(usable)
+            for group in ([t for t in self.tracks if t.confirmed], [t for t in self.tracks if not t.confirmed]):
+                for i, track in self._hungarian(stamp_ns, [detections[i] for i in remaining], group):
+                    matched[remaining[i]] = track
+                remaining = [i for i in remaining if i not in matched]
+        seen = set()
+        for i, track in matched.items():
+            detection = detections[i]
+            track.hits.append(True)
+            track.misses = 0
+            track.last_seen_ns = stamp_ns
+            track.last_keypoints = np.asarray(detection.keypoints, dtype=float)
+            track.last_visible = self._visible(detection)
+            seen.add(track.track_id)
+            pairs[i] = (detection, track)
+        for track in self.tracks:
+            track.rounds += 1
+            if track.track_id not in seen:
+                track.hits.append(False)
+                track.misses += 1
+            self._transition(track, stamp_ns)
+        for i in usable:
+            if i not in matched:
+                key = detections[i].index if self.config.persistent_ids else None
+                track = Track(next(self._ids), self, stamp_ns, detections[i], key)
+                self.tracks.append(track)
+                if key is not None:
+                    self._by_key[key] = track
+                pairs[i] = (detections[i], track)
+        self._forget_deleted()
+        return [pair if pair is not None else (detection, None) for pair, detection in zip(pairs, detections)]
+
+    def _forget_deleted(self) -> None:
+        for track in self.tracks:
+            if not track.alive and track.key is not None and self._by_key.get(track.key) is track:
+                del self._by_key[track.key]
+        self.tracks = [track for track in self.tracks if track.alive]
+
+    def _transition(self, track: Track, stamp_ns) -> None:
+        config = self.config
+        if track.state == TENTATIVE:
+            if sum(track.hits) >= config.confirm_hits:
+                track.state = CONFIRMED
+            elif track.rounds >= config.confirm_window - 1 or track.misses >= config.max_misses:
+                track.state = DELETED
+        elif track.state == CONFIRMED and track.misses >= config.max_misses:
+            track.state = DELETED
+
+    def association_cost(self, detection, predicted: np.ndarray) -> float:
+        """Median distance (pixels) between the detection's visible keypoints and the predicted
+        keypoints (inf with fewer than 3 in common)."""
+        common = self._visible(detection) & np.all(np.isfinite(predicted), axis=1)
+        if np.count_nonzero(common) < 3:
+            return np.inf
+        return float(np.median(np.linalg.norm(detection.keypoints[common] - predicted[common], axis=1)))
+
+    def gate(self, track: Track, predicted: np.ndarray, stamp_ns=None) -> float:
+        """max(gate_px, gate_fraction x the predicted image's bounding-box diagonal), times
+        1 + (prediction horizon) / gate_growth_s, twice that for a track without a pose."""
+        finite = predicted[np.all(np.isfinite(predicted), axis=1)]
+        size = float(np.linalg.norm(finite.max(axis=0) - finite.min(axis=0))) if len(finite) else 0.0
+        gate = max(self.config.gate_px, self.config.gate_fraction * size)
+        reference_s = track.pose_stamp_s if track.poses else _seconds(track.last_seen_ns)
+        if stamp_ns is not None and reference_s is not None:
+            gate *= 1.0 + max(_seconds(stamp_ns) - reference_s, 0.0) / self.config.gate_growth_s
+        return gate if track.poses else 2.0 * gate
+
+    def _hungarian(self, stamp_ns, detections, tracks) -> list:
+        if not detections or not tracks:
+            return []
+        cost = np.full((len(detections), len(tracks)), _INFEASIBLE)
+        for j, track in enumerate(tracks):
+            predicted = track.predicted_keypoints(stamp_ns)
+            gate = self.gate(track, predicted, stamp_ns)
+            for i, detection in enumerate(detections):
+                value = self.association_cost(detection, predicted)
+                if value <= gate:
+                    cost[i, j] = value
+        rows, columns = linear_sum_assignment(cost)
+        return [(int(i), tracks[j]) for i, j in zip(rows, columns) if cost[i, j] < _INFEASIBLE]
+
+    # ------------------------------------------------------------------ estimates
+    def update(self, track: Track, stamp_ns, estimate) -> TrackUpdate:
+        """Take the estimate of ``track``'s detection at ``stamp_ns`` (a CameraEstimate, or any
+        object with rotation, position, coefficients, suspect, shape_information,
+        shape_gradient, prior_weight; None when the solve failed)."""
+        track.updates += 1
+        if estimate is None:
+            return TrackUpdate(track.track_id, track.state, '', False, False, track.fused_coefficients)
+        track.estimates += 1
+        stamp_s = _seconds(stamp_ns)
+        rotation = np.asarray(estimate.rotation, dtype=float)
+        position = np.asarray(estimate.position, dtype=float)
+        status = track.consistency(stamp_ns, estimate)
+        adopted = False
+        if not status:
+            track.pending = []
+            adopted = True
+        else:
+            agrees = all(rotation_angle_deg(rotation, pending[1]) <= self.config.max_rotation_deg
+                         for pending in track.pending[-1:])
+            track.pending = (track.pending if agrees else []) + [(stamp_s, rotation, position)]
+            if len(track.pending) >= self.config.adopt_after:
+                track.poses.clear()
+                for pending in track.pending[:-1]:
+                    track.poses.append(pending)
+                track.pending = []
+                adopted = True
+        if adopted:
+            if track.poses and stamp_s < track.poses[-1][0]:
+                pass                                  # an older frame than the track's newest: no motion
+            else:
+                track.poses.append((stamp_s, rotation, position))
+            track.coefficients = np.asarray(estimate.coefficients, dtype=float)
+        fused = False
+        information = getattr(estimate, 'shape_information', None)
+        gradient = getattr(estimate, 'shape_gradient', None)
+        if (not status and not getattr(estimate, 'suspect', '') and information is not None and gradient is not None
+                and np.all(np.isfinite(information)) and np.all(np.isfinite(gradient))):
+            residual_sq, inliers = _residuals_of(estimate)
+            track.terms.append(FusionTerm(stamp_s, np.asarray(estimate.coefficients, dtype=float),
+                                          np.asarray(information, dtype=float), np.asarray(gradient, dtype=float),
+                                          float(getattr(estimate, 'prior_weight', 0.0)), residual_sq, inliers))
+            track._fused_valid = False
+            fused = True
+        return TrackUpdate(track.track_id, track.state, status, fused, adopted, track.fused_coefficients)
+
+
+def _residuals_of(estimate) -> tuple[float, int]:
+    """(sum of the inliers' squared residuals, inlier count) of a CameraEstimate
+    (reprojection_rms_px over weak.inliers), (NaN, 0) when it does not say."""
+    weak = getattr(estimate, 'weak', None)
+    inliers = getattr(weak, 'inliers', None)
+    rms = float(getattr(estimate, 'reprojection_rms_px', float('nan')))
+    if inliers is None or not np.isfinite(rms):
+        return float('nan'), 0
+    count = int(np.count_nonzero(inliers))
+    return count * rms ** 2, count
+
+
+class Trackers:
+    """One Tracker per category with unique track ids: what the node keeps.
+
+    ``models``: {category: BasisModel or (K, N, 3) basis}."""
+
+    def __init__(self, models: Mapping, intrinsics: Intrinsics | None = None, config: TrackerConfig | None = None):
+        self.config = (config or TrackerConfig()).validate()
+        self._ids = itertools.count()
+        self.trackers = {category: Tracker(category, model, intrinsics, self.config, self._ids)
+                         for category, model in models.items()}
+
+    def set_intrinsics(self, intrinsics: Intrinsics | None) -> None:
+        for tracker in self.trackers.values():
+            tracker.intrinsics = intrinsics
+
+    def associate(self, stamp_ns, detections) -> list:
+        """[(detection, track or None)] in input order; every category's tracker runs (also
+        the ones without detections in this frame: their tracks count a miss)."""
+        detections = list(detections)
+        pairs = [(detection, None) for detection in detections]
+        for category, tracker in self.trackers.items():
+            index = [i for i, detection in enumerate(detections) if detection.category == category]
+            for i, pair in zip(index, tracker.associate(stamp_ns, [detections[i] for i in index])):
+                pairs[i] = pair
+        return pairs
+
+    def update(self, track: Track, stamp_ns, estimate) -> TrackUpdate:
+        return self.trackers[track.category].update(track, stamp_ns, estimate)
+
+    @property
+    def tracks(self) -> list:
+        return [track for tracker in self.trackers.values() for track in tracker.tracks]
+
+
+def identity_switches(assignments) -> dict:
+    """Identity switches of (frame, truth id, track id) triples (track id None: not tracked):
+    ``switches``, the number of times a truth object's track id differs from its previous
+    one; ``merges``, track ids given to more than one truth object; per truth object the track
+    ids it had (in order of first use)."""
+    previous, histories, owners = {}, {}, {}
+    switches = 0
+    for _, truth_id, track_id in sorted(assignments, key=lambda item: item[0]):
+        if track_id is None:
+            continue
+        if truth_id in previous and previous[truth_id] != track_id:
+            switches += 1
+        previous[truth_id] = track_id
+        history = histories.setdefault(truth_id, [])
+        if track_id not in history:
+            history.append(track_id)
+        owners.setdefault(track_id, set()).add(truth_id)
+    merges = sum(1 for truths in owners.values() if len(truths) > 1)
+    return {'switches': switches, 'merges': merges, 'tracks_per_object': histories}
+
+
+__all__ = ['se3_exp', 'se3_log', 'se3_log_many', 'TrackerConfig', 'Tracker', 'Trackers', 'Track', 'TrackUpdate', 'FusionTerm', 'simplex_qp',
+           'fuse_shape', 'fused_prior_weight', 'coefficient_variance',
+           'identity_switches', 'TENTATIVE', 'CONFIRMED', 'DELETED']
