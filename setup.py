@@ -37,6 +37,7 @@ setup(
     entry_points={
         'console_scripts': [
             'shape_estimator_node = shape_estimator.node:main',
+            'shape_estimator_lifecycle_node = shape_estimator.node:lifecycle_main',
             'shape-estimate = shape_estimator.cli.estimate:main',
             'shape-model = shape_estimator.cli.model:main',
             'shape-synth = shape_estimator.cli.synth:main',

@@ -12,16 +12,24 @@ settings checked); the new pipeline is then built off the executor (in the worke
 or a builder thread) while frames are still solved with the previous one, and applies once
 built. Every frame received is processed, dropped, rejected or failed with a reason, and the
 health report counts each. See README.md, "The ROS 2 node".
+
+Two nodes share that wiring (:class:`EstimatorCore`): :class:`ShapeEstimatorNode` (entry point
+``shape_estimator_node``) builds it at construction; the managed
+:class:`ShapeEstimatorLifecycleNode` (``shape_estimator_lifecycle_node``) builds it at
+configure, accepts frames while active and releases it at cleanup, shutdown or on error (see
+docs/lifecycle.md).
 """
 from __future__ import annotations
 
 import collections
 import concurrent.futures
 import dataclasses
+import functools
 import os
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,8 +39,10 @@ from geometry_msgs.msg import PoseArray
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
@@ -56,11 +66,19 @@ LATENCY_WINDOW = 200       # frames over which the health report's percentiles a
 # reliable keep-last reader with a short history loses samples when the process stalls).
 RELIABLE_INPUT_DEPTH = 100
 STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, never for a solve
+WORKER_THREAD = 'shape_estimator_worker'
+# Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
+# delivers the answer of the shutdown transition (and its transition event).
+FINALIZED_LINGER_S = 0.25
 # A latched CameraInfo (reliable, transient local) is received by a second subscription; the
 # sensor-data one matches best-effort and reliable volatile publishers.
 CAMERA_INFO_LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LEVEL_NAMES = {estimate_messages.OK: 'ok', estimate_messages.WARN: 'warn', estimate_messages.ERROR: 'error'}
+# What a bad parameter or model file raises (ModelError and ResourceError included), and
+# solver processes that cannot start (OSError).
+CONFIGURATION_ERRORS = (ProblemError, DetectionError, OSError)
+UNCONFIGURED_ONLY = 'Lifecycle node: can be changed only while unconfigured (cleanup, set, configure).'
 
 
 def _floating(description, low, high, default, read_only=False):
@@ -141,6 +159,8 @@ PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certi
                        'certify_evaluations', 'shape_prior',
                        'score_threshold', 'score_to_weight',
                        'min_visible_keypoints', 'coefficient_output', 'max_pixel_coordinate')
+# Read-only in the unmanaged node: they shape the subscriptions, publishers or processes.
+READ_ONLY_PARAMETERS = tuple(name for name, (_, descriptor) in PARAMETERS.items() if descriptor.read_only)
 
 
 @dataclass(frozen=True)
@@ -148,6 +168,7 @@ class PendingFrame:
     frame: object            # shape_estimator.detections.Frame (its frame_id already the output's)
     stamp_ns: int            # header stamp, or the node clock at reception when there is none
     received: float          # time.monotonic() at reception
+    epoch: int = 0           # EstimatorCore._epoch at reception: stale once the node was deactivated
 
 
 class Health:
@@ -156,12 +177,15 @@ class Health:
     Every frame received is, at any time, exactly one of: rejected (unreadable message),
     dropped (queue full), queued, in flight (in a solver), processed (published), failed
     (answered with ERROR without an estimate: a solver process died with it, no CameraInfo
-    yet, an error). The node changes the queue and these counters together under its lock,
-    so ``frames_unaccounted`` in the report is 0 unless there is a bug."""
+    yet, an error), discarded (the lifecycle node was deactivated while it waited or was in
+    flight: not published). The node changes the queue and these counters together under its
+    lock, so ``frames_unaccounted`` in the report is 0 unless there is a bug. Messages that come
+    while the lifecycle node is inactive are not received frames: ``inactive`` counts them."""
 
     def __init__(self):
         self.lock = threading.Lock()
         self.received = self.rejected = self.processed = self.dropped = self.failed = self.in_flight = 0
+        self.discarded = self.inactive = 0
         self.detections = collections.Counter()      # 'ok', 'warn', 'error'
         self.latency_ms = collections.deque(maxlen=LATENCY_WINDOW)
         self.process_ms = collections.deque(maxlen=LATENCY_WINDOW)
@@ -186,7 +210,9 @@ class Health:
                 'frames_in_flight': self.in_flight,
                 'messages_rejected': self.rejected,
                 'frames_unaccounted': self.received - (self.processed + self.dropped + self.failed + self.rejected
-                                                       + self.in_flight + queue_length),
+                                                       + self.discarded + self.in_flight + queue_length),
+                'frames_discarded': self.discarded,
+                'frames_inactive': self.inactive,
                 'detections_ok': self.detections['ok'],
                 'detections_warn': self.detections['warn'],
                 'detections_error': self.detections['error'],
@@ -200,79 +226,134 @@ class Health:
         return values, dropped_now, failed_now
 
 
-class ShapeEstimatorNode(Node):
-    def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, **kwargs)
-        for name, (default, descriptor) in PARAMETERS.items():
-            self.declare_parameter(name, default, descriptor)
-        self._values = {name: self.get_parameter(name).value for name in PARAMETERS}
-        # BLAS thread pools: the libraries loaded so far now, those loaded later (and the
-        # solver processes) through the environment.
-        self._blas_node = limit_blas_threads(self._values['blas_threads'])
-        self._input_type = self._values['input_type']
-        message_class = message_type(self._input_type)            # DetectionError for a bad input_type
-        if self._values['input_qos'] not in INPUT_QOS:
-            raise ProblemError('input_qos', f'must be one of {INPUT_QOS}, got {self._values["input_qos"]!r}')
-        self._use_camera_info = bool(self._values['use_camera_info'])
-        self._camera_intrinsics = None                            # from CameraInfo, when subscribed
-        self._camera_frame_id = ''
+class EstimatorCore:
+    """The node's wiring, shared by :class:`ShapeEstimatorNode` and
+    :class:`ShapeEstimatorLifecycleNode`: from a full set of parameter values, the validated
+    pipeline, the solver processes (or the in-process pipeline and its builder thread), the
+    input queue and the worker thread, the health counters, and the node's publishers,
+    subscriptions and health timer (created on ``node``, destroyed by :meth:`release`).
+
+    Raises ProblemError, DetectionError or OSError (a bad parameter or model file, solver
+    processes that do not start) having released whatever it had started. ``managed``: the
+    output publishers are lifecycle publishers (they publish only while activated) and frames
+    are accepted only between :meth:`activate` and :meth:`deactivate`; otherwise frames are
+    accepted from the start."""
+
+    def __init__(self, node: Node, values: dict, managed: bool = False):
+        self.node = node
+        self.managed = managed
+        self._logger = node.get_logger()
+        self._values = dict(values)
+        self._entities = []                                       # (destroy, entity) of what this created
         self._lock = threading.Condition()                        # the queue, the counters, the active pipeline
+        self._publish_lock = threading.RLock()                    # a frame's messages, the epoch
         self._health = Health()
         self._stop = threading.Event()
         self._fatal = ''                                          # why the worker thread gave up
         self._apply_error = ''                                    # a change whose build failed
-        self._active = self._validate(self._values)               # PipelineSpec: what frames are solved with
-        self._pipeline = None                                     # its EstimationPipeline (solver_processes 0)
-        self._pending = collections.deque()                       # specs being built, oldest first
+        self._accepting = not managed                             # frames go to the queue (lifecycle: active)
+        self._epoch = 0                                           # +1 at each deactivate: older frames are stale
         self._pool = None
         self._builder = None
-        if self._values['solver_processes'] > 0:
+        self._worker = None
+        try:
+            self._start()
+        except BaseException:
+            self.release()
+            raise
+
+    def _start(self) -> None:
+        values = self._values
+        # BLAS thread pools: the libraries loaded so far now, those loaded later (and the
+        # solver processes) through the environment.
+        self._blas_node = limit_blas_threads(values['blas_threads'])
+        self._input_type = values['input_type']
+        message_class = message_type(self._input_type)            # DetectionError for a bad input_type
+        if values['input_qos'] not in INPUT_QOS:
+            raise ProblemError('input_qos', f'must be one of {INPUT_QOS}, got {values["input_qos"]!r}')
+        self._use_camera_info = bool(values['use_camera_info'])
+        self._camera_intrinsics = None                            # from CameraInfo, when subscribed
+        self._camera_frame_id = ''
+        self._active = self._validate(values)                     # PipelineSpec: what frames are solved with
+        self._pipeline = None                                     # its EstimationPipeline (solver_processes 0)
+        self._pending = collections.deque()                       # specs being built, oldest first
+        if values['solver_processes'] > 0:
             # Worker processes start and build before the subscription exists: no input waits for them.
-            self._pool = ProcessPool(self._values['solver_processes'], threads=self._values['blas_threads'])
+            self._pool = ProcessPool(values['solver_processes'], threads=values['blas_threads'])
             try:
                 self._pool.warm_up()
                 self._pool.prepare(self._active).result(timeout=300)
             except PipelineBuildError as error:      # valid settings whose solvers cannot be built
-                self._pool.shutdown()
                 raise ProblemError('solver', str(error)) from None
-            except BaseException:
-                self._pool.shutdown()
-                raise
         else:
             self._pipeline = EstimationPipeline(self._active.models, self._active.config)
             self._builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='shape_estimator_build')
-        self._blas_node = limit_blas_threads(self._values['blas_threads'])   # and what the build loaded
-        self._frames = collections.deque(maxlen=self._values['queue_depth'])
-        self._publish_lock = threading.Lock()
-        self._name_prefix = self.get_fully_qualified_name()
+        self._blas_node = limit_blas_threads(values['blas_threads'])   # and what the build loaded
+        self._frames = collections.deque(maxlen=values['queue_depth'])
+        self._name_prefix = self.node.get_fully_qualified_name()
         self._restarts_reported = 0
 
-        self._poses = self.create_publisher(PoseArray, '~/poses', 10)
-        self._coefficients = self.create_publisher(Float64MultiArray, '~/coefficients', 10)
-        self._certificates = self.create_publisher(DiagnosticArray, '~/certificates', 10)
-        self._markers = self.create_publisher(MarkerArray, '~/markers', 10)
-        self._estimates = self.create_publisher(typed_messages.message_type(), '~/estimates', 10)
-        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        input_qos = (qos_profile_sensor_data if self._values['input_qos'] == 'best_effort'
+        output = self._create_output_publisher
+        self._poses = output(PoseArray, '~/poses')
+        self._coefficients = output(Float64MultiArray, '~/coefficients')
+        self._certificates = output(DiagnosticArray, '~/certificates')
+        self._markers = output(MarkerArray, '~/markers')
+        self._estimates = output(typed_messages.message_type(), '~/estimates')
+        # The health report is no output: it is published whenever the pipeline exists (the
+        # lifecycle node's report says whether it is active).
+        self._diagnostics = self._own(self.node.destroy_publisher,
+                                      self.node.create_publisher(DiagnosticArray, '/diagnostics', 10))
+        input_qos = (qos_profile_sensor_data if values['input_qos'] == 'best_effort'
                      else QoSProfile(depth=RELIABLE_INPUT_DEPTH))
-        self._subscription = self.create_subscription(message_class, 'keypoints', self._on_keypoints, input_qos)
+        self._subscription = self._own(self.node.destroy_subscription, self.node.create_subscription(
+            message_class, 'keypoints', self._on_keypoints, input_qos))
         if self._use_camera_info:
             self._camera_subscriptions = [
-                self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info, qos)
+                self._own(self.node.destroy_subscription,
+                          self.node.create_subscription(CameraInfo, 'camera_info', self._on_camera_info, qos))
                 for qos in (qos_profile_sensor_data, CAMERA_INFO_LATCHED_QOS)]
-        self._timer = self.create_timer(self._values['diagnostics_period_s'], self._publish_health)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._timer = self._own(self.node.destroy_timer,
+                                self.node.create_timer(values['diagnostics_period_s'], self._publish_health))
         # SIGINT/SIGTERM shut the context down: stop publishing and solving at once.
-        self.context.on_shutdown(self._stop.set)
+        self.node.context.on_shutdown(self._stop.set)
         work = self._work if self._pool is None else self._work_in_processes
-        self._worker = threading.Thread(target=self._guarded, args=(work,), name='shape_estimator_worker',
-                                        daemon=True)
+        self._worker = threading.Thread(target=self._guarded, args=(work,), name=WORKER_THREAD, daemon=True)
         self._worker.start()
         intrinsics = 'poses metric once a CameraInfo is received' if self._use_camera_info else \
             ('metric poses' if self._active.config.intrinsics else 'image-plane poses')
-        self.get_logger().info(
-            f'{self._input_type} on {self._subscription.topic_name}, solver {self._values["solver"]}, '
-            f'categories {", ".join(self._values["categories"])}, {intrinsics}')
+        self._logger.info(
+            f'{self._input_type} on {self._subscription.topic_name}, solver {values["solver"]}, '
+            f'categories {", ".join(values["categories"])}, {intrinsics}'
+            + (', solver processes ready' if self._pool is not None else '')
+            + ('; inactive until activated' if self.managed else ''))
+
+    def _own(self, destroy, entity):
+        self._entities.append((destroy, entity))
+        return entity
+
+    def _create_output_publisher(self, message_class, topic: str):
+        if self.managed:   # rclpy.lifecycle: publishes only while the node is active
+            return self._own(self.node.destroy_lifecycle_publisher,
+                             self.node.create_lifecycle_publisher(message_class, topic, 10))
+        return self._own(self.node.destroy_publisher, self.node.create_publisher(message_class, topic, 10))
+
+    # ------------------------------------------------------------------ activation (lifecycle)
+    def activate(self) -> None:
+        """Accept frames from now on (the caller has activated the output publishers)."""
+        with self._lock:
+            self._accepting = True
+
+    def deactivate(self) -> None:
+        """Stop accepting frames; frames waiting and frames in flight are not published (counted
+        as discarded). Returns at once: the solver processes finish their solve and stay warm."""
+        with self._publish_lock:             # no frame's messages are being published past this
+            self._epoch += 1
+        with self._lock:
+            self._accepting = False
+            discarded = len(self._frames)
+            self._frames.clear()
+            with self._health.lock:
+                self._health.discarded += discarded
 
     # ------------------------------------------------------------------ configuration
     def _intrinsics(self, values) -> Intrinsics | None:
@@ -331,7 +412,7 @@ class ShapeEstimatorNode(Node):
                 if spec in self._pending:
                     self._pending.remove(spec)
                 self._apply_error = f'parameter change not applied: {error}; still solving with the previous settings'
-            self.get_logger().error(self._apply_error)
+            self._logger.error(self._apply_error)
             return
         with self._lock:
             if spec in self._pending:
@@ -343,14 +424,16 @@ class ShapeEstimatorNode(Node):
                 self._apply_error = ''
             self._lock.notify_all()
 
-    def _on_set_parameters(self, parameters) -> SetParametersResult:
+    def on_set_parameters(self, parameters) -> SetParametersResult:
+        """The on-set-parameters callback: validate the new values synchronously, then have the
+        pipeline they describe built off the executor."""
         start = time.perf_counter()
         values = dict(self._values)
         values.update({parameter.name: parameter.value for parameter in parameters})
         try:
             spec = self._validate(values)
         except (ProblemError, DetectionError, OSError) as error:   # ModelError and ResourceError included
-            self.get_logger().warning(f'parameter change refused: {error}')
+            self._logger.warning(f'parameter change refused: {error}')
             return SetParametersResult(successful=False, reason=str(error))
         with self._lock:
             if values['queue_depth'] != self._frames.maxlen:
@@ -365,16 +448,16 @@ class ShapeEstimatorNode(Node):
         except RuntimeError as error:   # the solver processes are stopped (shutting down, or gave up)
             return SetParametersResult(successful=False, reason=str(error))
         changed = ', '.join(f'{p.name}={p.value}' for p in parameters)
-        self.get_logger().info(f'parameters changed ({changed}) in {1e3 * (time.perf_counter() - start):.1f} ms; '
-                               'they apply once the solvers are rebuilt (at once when nothing needs rebuilding)')
+        self._logger.info(f'parameters changed ({changed}) in {1e3 * (time.perf_counter() - start):.1f} ms; '
+                          'they apply once the solvers are rebuilt (at once when nothing needs rebuilding)')
         return SetParametersResult(successful=True)
 
     def _on_camera_info(self, message: CameraInfo):
         try:
             intrinsics = intrinsics_from_camera_info(message)
         except ProblemError as error:
-            self.get_logger().error(f'ignoring camera_info: {error}',
-                                    throttle_duration_sec=self._values['log_throttle_s'])
+            self._logger.error(f'ignoring camera_info: {error}',
+                               throttle_duration_sec=self._values['log_throttle_s'])
             return
         frame_id = message.header.frame_id
         if intrinsics == self._camera_intrinsics and frame_id == self._camera_frame_id:
@@ -382,7 +465,7 @@ class ShapeEstimatorNode(Node):
         try:
             spec = self._validate(self._values, intrinsics=intrinsics)
         except ProblemError as error:   # e.g. a solver refusing the new aspect ratio
-            self.get_logger().error(f'ignoring camera_info: {error}', throttle_duration_sec=self._values['log_throttle_s'])
+            self._logger.error(f'ignoring camera_info: {error}', throttle_duration_sec=self._values['log_throttle_s'])
             return
         first = self._camera_intrinsics is None
         self._camera_frame_id = frame_id
@@ -392,8 +475,8 @@ class ShapeEstimatorNode(Node):
                 self._request(spec)
             except RuntimeError:
                 return
-            self.get_logger().info(f'intrinsics from camera_info{" (first)" if first else ""}: {intrinsics}, '
-                                   f'frame {frame_id or "(empty)"}')
+            self._logger.info(f'intrinsics from camera_info{" (first)" if first else ""}: {intrinsics}, '
+                              f'frame {frame_id or "(empty)"}')
 
     # ------------------------------------------------------------------ input
     def _frame_id(self, header_frame_id: str) -> str:
@@ -404,8 +487,14 @@ class ShapeEstimatorNode(Node):
         return self._values['frame_id']
 
     def _on_keypoints(self, message):
+        if not self._accepting:              # lifecycle node, inactive: not a received frame
+            with self._health.lock:
+                self._health.inactive += 1
+            self._logger.info('keypoints ignored: the node is inactive (activate it to estimate)',
+                              throttle_duration_sec=self._values['log_throttle_s'])
+            return
         received = time.monotonic()
-        now_ns = self.get_clock().now().nanoseconds
+        now_ns = self.node.get_clock().now().nanoseconds
         header = getattr(message, 'header', None)
         stamp_ns = stamp_to_ns(header.stamp) if header is not None else now_ns
         frame_id = self._frame_id(header.frame_id if header is not None else '')
@@ -420,7 +509,7 @@ class ShapeEstimatorNode(Node):
                 self._health.rejected += 1
             self._reject(reason, stamp_ns, frame_id)
             return
-        pending = PendingFrame(dataclasses.replace(frame, frame_id=frame_id), stamp_ns, received)
+        pending = PendingFrame(dataclasses.replace(frame, frame_id=frame_id), stamp_ns, received, self._epoch)
         with self._lock:
             waiting = self._use_camera_info and self._active.config.intrinsics is None
             with self._health.lock:
@@ -436,12 +525,12 @@ class ShapeEstimatorNode(Node):
             reason = (f'no CameraInfo received yet on {self._camera_subscriptions[0].topic_name}: poses would be '
                       'in pixels, not metres' if self._camera_intrinsics is None else
                       'CameraInfo received; the solvers are being rebuilt for its intrinsics')
-            self.get_logger().warning(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
+            self._logger.warning(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
             self._fail_frame(pending, reason, self._active, values)
 
     def _reject(self, reason: str, stamp_ns: int, frame_id: str):
-        self.get_logger().warning(f'rejected {self._input_type} message: {reason}',
-                                  throttle_duration_sec=self._values['log_throttle_s'])
+        self._logger.warning(f'rejected {self._input_type} message: {reason}',
+                             throttle_duration_sec=self._values['log_throttle_s'])
         self._publish(self._certificates, estimate_messages.rejected_frame_message(
             reason, stamp_ns, frame_id, self._name_prefix, self._input_type))
 
@@ -455,10 +544,10 @@ class ShapeEstimatorNode(Node):
             if self._stop.is_set():
                 return
             self._fatal = f'worker thread failed: {type(error).__name__}: {error}'
-            self.get_logger().fatal(self._fatal)
+            self._logger.fatal(self._fatal)
             self._stop.set()
             try:
-                self.context.try_shutdown()
+                self.node.context.try_shutdown()
             except Exception:            # noqa: B902 - already shutting down
                 pass
 
@@ -520,7 +609,7 @@ class ShapeEstimatorNode(Node):
                 try:
                     result = future.result()
                 except WorkerDied as error:
-                    self.get_logger().error(f'{error}; its frame is answered with ERROR, a new process starts')
+                    self._logger.error(f'{error}; its frame is answered with ERROR, a new process starts')
                     self._fail_frame(pending, f'{error} while solving this frame', spec, values)
                     continue
                 except Exception as error:   # keep serving; the next frame may be fine
@@ -530,42 +619,60 @@ class ShapeEstimatorNode(Node):
         for future, *_ in in_flight:
             future.cancel()
 
+    def _answer(self, pending: PendingFrame, publish, count) -> None:
+        """Publish a frame's answer (``publish()``) and count it (``count(health)``), the frame
+        leaving the in-flight count; unless the node was deactivated since the frame came: then
+        nothing is published and it counts as discarded. Under the publish lock, which
+        :meth:`deactivate` takes to move the epoch: no answer is published after it."""
+        with self._publish_lock:
+            current = pending.epoch == self._epoch
+            try:
+                if current:
+                    publish()
+            finally:
+                with self._health.lock:
+                    self._health.in_flight -= 1
+                    if current:
+                        count(self._health)
+                    else:
+                        self._health.discarded += 1
+
     def _fail_frame(self, pending: PendingFrame, reason: str, spec: PipelineSpec, values):
         """Answer a frame that has no estimate: every detection ERROR with ``reason`` (or one
         frame-level ERROR status when it has none), empty poses and coefficients."""
         frame = pending.frame
-        self.get_logger().error(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
         result = FrameResult(frame.stamp_ns, frame.frame_id,
                              [DetectionResult(index=d.index, category=d.category, solver=spec.config.solver,
                                               error=reason) for d in frame.detections])
-        try:
+
+        def publish():
+            self._logger.error(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
             self._publish_messages(result, pending, spec, values)
             if not frame.detections:
                 self._publish(self._certificates, estimate_messages.failed_frame_message(
                     reason, pending.stamp_ns, frame.frame_id, self._name_prefix))
-        finally:
-            with self._health.lock:
-                self._health.in_flight -= 1
-                self._health.failed += 1
-                self._health.detections['error'] += len(frame.detections)
+
+        def count(health):
+            health.failed += 1
+            health.detections['error'] += len(frame.detections)
+        self._answer(pending, publish, count)
 
     def _publish_result(self, result, pending: PendingFrame, spec: PipelineSpec, values):
-        errors = [r for r in result.results if not r.ok]
-        if errors:
-            self.get_logger().warning(f'{len(errors)} of {len(result.results)} detections rejected; first: '
-                                      f'detection {errors[0].index}: {errors[0].error}',
-                                      throttle_duration_sec=values['log_throttle_s'])
-        try:
+        def publish():
+            errors = [r for r in result.results if not r.ok]
+            if errors:
+                self._logger.warning(f'{len(errors)} of {len(result.results)} detections rejected; first: '
+                                     f'detection {errors[0].index}: {errors[0].error}',
+                                     throttle_duration_sec=values['log_throttle_s'])
             self._publish_messages(result, pending, spec, values)
-        finally:
-            latency_ms = (time.monotonic() - pending.received) * 1e3
-            with self._health.lock:
-                self._health.in_flight -= 1
-                self._health.processed += 1
-                self._health.latency_ms.append(latency_ms)
-                self._health.process_ms.append(result.process_ms)
-                for detection in result.results:
-                    self._health.detections[LEVEL_NAMES[estimate_messages.level_of(detection)]] += 1
+
+        def count(health):
+            health.processed += 1
+            health.latency_ms.append((time.monotonic() - pending.received) * 1e3)
+            health.process_ms.append(result.process_ms)
+            for detection in result.results:
+                health.detections[LEVEL_NAMES[estimate_messages.level_of(detection)]] += 1
+        self._answer(pending, publish, count)
 
     def _publish_messages(self, result, pending: PendingFrame, spec: PipelineSpec, values):
         stamp_ns = pending.stamp_ns
@@ -582,7 +689,7 @@ class ShapeEstimatorNode(Node):
 
     def _publish(self, publisher, message):
         with self._publish_lock:
-            if self._stop.is_set() or not self.context.ok():
+            if self._stop.is_set() or not self.node.context.ok():
                 return
             publisher.publish(message)
 
@@ -600,6 +707,10 @@ class ShapeEstimatorNode(Node):
         if self._use_camera_info:
             values['camera_info_received'] = self._camera_intrinsics is not None
         values['blas_threads_node'] = max(self._blas_node.values(), default=0)
+        if self.managed:
+            values['lifecycle_state'] = 'active' if self._accepting else 'inactive'
+        else:
+            del values['frames_discarded'], values['frames_inactive']
         problems, level = [], estimate_messages.OK
         if self._pool is not None:
             restarts, restarts_now = self._pool.restarts, self._pool.restarts - self._restarts_reported
@@ -625,10 +736,12 @@ class ShapeEstimatorNode(Node):
             level = estimate_messages.ERROR
         message = (f'{values["processed_rate_hz"]:.1f} frames/s processed of {values["input_rate_hz"]:.1f} received; '
                    f'{dropped_now} dropped since the last report')
+        if self.managed and not self._accepting:
+            message = 'inactive: frames are not accepted until the node is activated; ' + message
         if problems:
             message += '; ' + '; '.join(problems)
         self._publish(self._diagnostics, estimate_messages.health_message(
-            f'{self._name_prefix}: health', level, message, values, self.get_clock().now().nanoseconds,
+            f'{self._name_prefix}: health', level, message, values, self.node.get_clock().now().nanoseconds,
             hardware_id=NODE_NAME))
 
     # ------------------------------------------------------------------ shutdown
@@ -642,33 +755,210 @@ class ShapeEstimatorNode(Node):
             self._pool.shutdown()
         if self._builder is not None:
             self._builder.shutdown(wait=False, cancel_futures=True)
-        if self._worker.is_alive():
+        if self._worker is not None and self._worker.is_alive():
             self._worker.join(timeout_s)
+
+    def release(self) -> None:
+        """:meth:`stop`, then destroy the publishers, subscriptions and timer this created."""
+        self.stop()
+        with self._publish_lock:             # no message is being published on what goes
+            entities, self._entities = self._entities, []
+        for destroy, entity in reversed(entities):
+            destroy(entity)
+
+    @property
+    def fatal(self) -> str:
+        """Why the worker thread gave up ('' when it did not)."""
+        return self._fatal
+
+    @property
+    def worker_pids(self) -> list:
+        return self._pool.pids() if self._pool is not None else []
+
+
+def declare_parameters(node: Node, managed: bool = False) -> None:
+    """Declare :data:`PARAMETERS` on ``node``. ``managed``: the read-only ones are declared
+    writable and :class:`ShapeEstimatorLifecycleNode` accepts changes to them only while
+    unconfigured (they are read at configure)."""
+    for name, (default, descriptor) in PARAMETERS.items():
+        if managed and descriptor.read_only:
+            descriptor = ParameterDescriptor(
+                description=f'{descriptor.description} {UNCONFIGURED_ONLY}', read_only=False,
+                floating_point_range=descriptor.floating_point_range, integer_range=descriptor.integer_range)
+        node.declare_parameter(name, default, descriptor)
+
+
+def parameter_values(node: Node) -> dict:
+    return {name: node.get_parameter(name).value for name in PARAMETERS}
+
+
+class ShapeEstimatorNode(Node):
+    """The unmanaged node: configured and active from construction until destroyed. Invalid
+    parameters or model files raise (the entry point exits with code 1)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        declare_parameters(self)
+        self._core = EstimatorCore(self, parameter_values(self))
+        self.add_on_set_parameters_callback(self._core.on_set_parameters)
+
+    def stop(self, timeout_s: float = STOP_JOIN_S) -> None:
+        self._core.stop(timeout_s)
 
     @property
     def fatal(self) -> str:
         """Why the node gave up ('' when it did not)."""
-        return self._fatal
+        return self._core.fatal
 
     def destroy_node(self):
         self.stop()
         return super().destroy_node()
 
 
-def main(args=None) -> int:
-    """Entry point: ``shape_estimator_node --ros-args --params-file FILE [-p name:=value ...]``.
-    SIGINT and SIGTERM (rclpy's signal handlers) end the spin; the solver processes are killed
-    (a solve in progress is not waited for), the node destroyed and rclpy shut down. Returns 1
-    when the configuration is invalid or the node gave up (its worker thread failed)."""
+def _logged(transition):
+    """A transition callback that logs an unexpected exception with its traceback and returns
+    ERROR (rclpy would turn it into ERROR without a word); the node then runs on_error."""
+    @functools.wraps(transition)
+    def run(self, state):
+        try:
+            return transition(self, state)
+        except Exception as error:   # noqa: B902 - any bug in a transition: ERROR, then on_error
+            self.get_logger().error(f'{transition.__name__} failed: {type(error).__name__}: {error}\n'
+                                    f'{traceback.format_exc()}')
+            return TransitionCallbackReturn.ERROR
+    return run
+
+
+class ShapeEstimatorLifecycleNode(LifecycleNode):
+    """The managed (lifecycle) node, with the same parameters, topics and behaviour as
+    :class:`ShapeEstimatorNode` once active (see docs/lifecycle.md):
+
+    - unconfigured: parameters declared (settable, checked only by their ranges), nothing else;
+    - configure: read the parameters, load and validate the models, start and build the solver
+      processes, create the publishers (lifecycle ones for the outputs), the subscriptions and
+      the health timer. A bad parameter or model file: FAILURE, the reason logged, unconfigured;
+    - activate: the output publishers publish and frames are accepted; frames that come while
+      inactive are not solved and are counted as ``frames_inactive``, not as received;
+    - deactivate: frames are no longer accepted; frames waiting or in flight are not published
+      (``frames_discarded``); the solver processes stay warm;
+    - cleanup (and on_error, which returns to unconfigured): stop and release everything;
+    - shutdown, from any state: release everything; the node is finalized and the entry point
+      exits (code 0).
+
+    The health report (/diagnostics) is published from configure to cleanup and says the state
+    (``lifecycle_state``). Parameters that the unmanaged node has read-only can be changed here
+    while unconfigured; the others as in the unmanaged node while configured."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        declare_parameters(self, managed=True)
+        self._core = None
+        self._fatal = ''
+        self.finalized = Future()            # done once the node reaches the finalized state
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info('unconfigured: configure loads the models and starts the solver processes')
+
+    # ------------------------------------------------------------------ transitions
+    @_logged
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            core = EstimatorCore(self, parameter_values(self), managed=True)
+        except CONFIGURATION_ERRORS as error:
+            self.get_logger().error(f'configure failed, staying unconfigured: {error}')
+            return TransitionCallbackReturn.FAILURE
+        self._core = core
+        return super().on_configure(state)
+
+    @_logged
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        result = super().on_activate(state)   # the lifecycle publishers, first: then frames
+        if result == TransitionCallbackReturn.SUCCESS:
+            self._core.activate()
+            self.get_logger().info('active: accepting frames')
+        return result
+
+    @_logged
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._core.deactivate()               # frames first: nothing is published past this
+        self.get_logger().info('inactive: frames are not accepted; frames waiting or in flight are discarded')
+        return super().on_deactivate(state)
+
+    @_logged
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info('unconfigured: solver processes, publishers and subscriptions released')
+        return super().on_cleanup(state)
+
+    @_logged
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info(f'shut down from {state.label}: finalized')
+        self.finalized.set_result(state.label)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        try:
+            self._release()
+        except Exception as error:   # noqa: B902 - FAILURE: finalized
+            self.get_logger().fatal(f'error processing could not release: {type(error).__name__}: {error}')
+            self.finalized.set_result('errorprocessing')
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().error(f'error in a transition from {state.label}: everything released, unconfigured')
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self) -> None:
+        core, self._core = self._core, None
+        if core is not None:
+            self._fatal = self._fatal or core.fatal
+            core.release()
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        core = self._core
+        if core is None:                     # unconfigured: read and validated at configure
+            return SetParametersResult(successful=True)
+        fixed = [parameter.name for parameter in parameters if parameter.name in READ_ONLY_PARAMETERS]
+        if fixed:
+            return SetParametersResult(successful=False, reason=f'{", ".join(fixed)}: {UNCONFIGURED_ONLY}')
+        return core.on_set_parameters(parameters)
+
+    # ------------------------------------------------------------------ for the entry point and tests
+    @property
+    def core(self) -> EstimatorCore | None:
+        """The wiring while configured (inactive or active), else None."""
+        return self._core
+
+    @property
+    def fatal(self) -> str:
+        """Why the node gave up ('' when it did not)."""
+        core = self._core
+        return self._fatal or (core.fatal if core is not None else '')
+
+    def destroy_node(self):
+        self._release()
+        return super().destroy_node()
+
+
+def _workers_busy() -> bool:
+    """A worker thread (of this or of an earlier configuration) still in a solve."""
+    return any(thread.name == WORKER_THREAD and thread.is_alive() for thread in threading.enumerate())
+
+
+def _run(node_class, args) -> int:
     rclpy.init(args=args)
     node = None
     status = 0
     try:
-        node = ShapeEstimatorNode()
-        rclpy.spin(node)
+        node = node_class()
+        finalized = getattr(node, 'finalized', None)
+        if finalized is None:
+            rclpy.spin(node)
+        else:
+            rclpy.spin_until_future_complete(node, finalized)
+            if finalized.done():             # let DDS deliver the shutdown transition's answer
+                time.sleep(FINALIZED_LINGER_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ProblemError, DetectionError, OSError, ParameterException) as error:   # bad parameters or model files
+    except CONFIGURATION_ERRORS + (ParameterException,) as error:   # bad parameters or model files
         rclpy.logging.get_logger(NODE_NAME).fatal(f'cannot start: {error}')
         status = 1
     finally:
@@ -676,7 +966,7 @@ def main(args=None) -> int:
         if node is not None:
             status = 1 if node.fatal else status
             node.destroy_node()
-            busy = node._worker.is_alive()
+            busy = _workers_busy()
             # The node's rosout publisher is gone with its context: log to the console only.
             rclpy.logging.get_logger(f'{NODE_NAME}.main').info('worker stopped, node destroyed, shutting down')
         rclpy.try_shutdown()
@@ -685,6 +975,22 @@ def main(args=None) -> int:
         sys.stderr.flush()
         os._exit(status)
     return status
+
+
+def main(args=None) -> int:
+    """Entry point: ``shape_estimator_node --ros-args --params-file FILE [-p name:=value ...]``.
+    SIGINT and SIGTERM (rclpy's signal handlers) end the spin; the solver processes are killed
+    (a solve in progress is not waited for), the node destroyed and rclpy shut down. Returns 1
+    when the configuration is invalid or the node gave up (its worker thread failed)."""
+    return _run(ShapeEstimatorNode, args)
+
+
+def lifecycle_main(args=None) -> int:
+    """Entry point of the managed node: ``shape_estimator_lifecycle_node --ros-args ...``. The
+    node starts unconfigured and is driven through ``/<node>/change_state``. Returns 0 once it
+    is finalized (the shutdown transition, from any state) or on SIGINT/SIGTERM (everything
+    released at once, as by the unmanaged node); 1 if its worker thread failed."""
+    return _run(ShapeEstimatorLifecycleNode, args)
 
 
 if __name__ == '__main__':
