@@ -235,6 +235,9 @@ def shape_information(fit: PerspectiveFit, weights, basis, image: ImageModel) ->
     add their models; see shape_estimator.tracking."""
     weights = np.asarray(weights, dtype=float)
     used = np.flatnonzero(weights > 0)
+    if used.size == 0:
+        num_shapes = basis.shape[0]
+        return np.zeros((num_shapes, num_shapes)), np.zeros(num_shapes)
     sqrt_w = np.repeat(np.sqrt(weights[used]), 2)
     jac = image_jacobian(fit.rotation, fit.position, fit.coefficients, basis[:, used, :], image) * sqrt_w[:, None]
     residual = fit.residuals[used].ravel() * sqrt_w
@@ -687,6 +690,9 @@ class CameraShapeSharp:
         if not candidates:
             raise ProblemError('keypoints', 'no pose hypothesis fits the keypoints (no consensus, GNC failed)')
         best = min(candidates, key=lambda c: c.cost)
+        if np.count_nonzero(best.inliers) < MIN_FIT_POINTS:
+            raise ProblemError('keypoints', f'no pose hypothesis keeps {MIN_FIT_POINTS} keypoints within the noise '
+                               f'bound of {self.noise_bound:g} px (the best keeps {np.count_nonzero(best.inliers)})')
         suspect = self._suspicion(best, candidates)
         prior_weight = self.prior_weight(self.noise_bound / 3.0)
         noise_used = self.noise_bound / 3.0

@@ -312,6 +312,15 @@ def test_extra_hypotheses_are_explored_and_compared():
     assert rotation_angle_deg(misled.rotation, truth.rotation) < 2.0      # a wrong hint loses on the cost
 
 
+def test_keypoints_no_hypothesis_fits_are_an_error_that_says_so():
+    rng = np.random.default_rng(5)
+    solver = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=INTRINSICS, certify_evaluations=0,
+                              sdp_fallback=False)
+    from shape_estimator.problem import ProblemError
+    with pytest.raises(ProblemError, match='no pose hypothesis keeps 4 keypoints within the noise bound'):
+        solver.solve(rng.uniform([0, 0], [1280, 720], size=(26, 2)), np.ones(26))   # nothing but outliers
+
+
 def test_bad_options_name_the_option():
     from shape_estimator.problem import ProblemError
     with pytest.raises(ProblemError, match='shape_prior'):
