@@ -16,9 +16,10 @@ tracker associates by image distance).
 
 Per frame (:func:`run_stream`, the seam for the node-level version: it takes any callable
 Frame -> [DetectionOutcome]): :class:`InProcess` associates the frame's detections
-(shape_estimator.tracking.Trackers), solves each with the pipeline's solver (config/params.yaml
-as the node builds it, see bench_vs_pnp.shipped_pipeline_config) given its track's prediction
-as an extra hypothesis, and updates the track with the estimate. The baseline 'no hint'
+(shape_estimator.tracking.Trackers), runs EstimationPipeline.process_detection on each
+(config/params.yaml as the node builds it, see bench_vs_pnp.shipped_pipeline_config) with its
+track's prediction as a hint (Detection.hints), and updates the track with the result's
+CameraEstimate (DetectionResult.camera). The baseline 'no hint'
 (setting 1car_10hz only) is the same without the prediction (tracks and fusion still run).
 
 Measured: solve time per detection (perf_counter around the solve) and per frame (the
@@ -52,7 +53,7 @@ import argparse  # noqa: E402
 import datetime  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+from dataclasses import dataclass, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -66,9 +67,7 @@ from bench.bench_vs_pnp import (parse_list, shipped_models, shipped_node_paramet
 from bench.common import RESULTS_DIR, format_table, machine_info  # noqa: E402
 from shape_estimator.detections import Detection, Frame  # noqa: E402
 from shape_estimator.evaluation import shape_error  # noqa: E402
-from shape_estimator.perspective import CameraEstimate  # noqa: E402
 from shape_estimator.pipeline import EstimationPipeline  # noqa: E402
-from shape_estimator.problem import ProblemError  # noqa: E402
 from shape_estimator.rotations import rotation_angle_deg  # noqa: E402
 from shape_estimator.synth import StreamConfig, generate_stream  # noqa: E402
 from shape_estimator.tracking import TrackerConfig, Trackers, identity_switches  # noqa: E402
@@ -111,41 +110,31 @@ class DetectionOutcome:
 
 
 class InProcess:
-    """Frame -> [DetectionOutcome]: association, a solve per detection with its track's
-    prediction as an extra hypothesis (``hint``), the track's update; all in this process.
-
-    The solve is the pipeline's (weights_for, the category's CameraShapeSharp, the result's
-    checks) with the hypothesis added: EstimationPipeline.process_detection takes none yet."""
+    """Frame -> [DetectionOutcome]: association, EstimationPipeline.process_detection of each
+    detection with its track's prediction as a hint (``hint``; Detection.hints), the track's
+    update with the result's CameraEstimate; all in this process."""
 
     def __init__(self, pipeline: EstimationPipeline, trackers: Trackers, hint: bool = True):
         self.pipeline, self.trackers, self.hint = pipeline, trackers, hint
-
-    def solve(self, detection: Detection, hypotheses) -> tuple[CameraEstimate | None, str, float]:
-        try:
-            keypoints, weights = self.pipeline.weights_for(detection)
-        except ProblemError as error:
-            return None, str(error), 0.0
-        start = time.perf_counter()
-        try:
-            estimate = self.pipeline.solver_for(detection.category).solve(keypoints, weights, hypotheses=hypotheses)
-        except ProblemError as error:
-            return None, f'rejected: {error}', (time.perf_counter() - start) * 1e3
-        except Exception as error:       # as the pipeline: a solver failure is an error result
-            return None, f'failed: {type(error).__name__}: {error}', (time.perf_counter() - start) * 1e3
-        return estimate, '', (time.perf_counter() - start) * 1e3
 
     def __call__(self, frame: Frame) -> list:
         outcomes = []
         for detection, track in self.trackers.associate(frame.stamp_ns, frame.detections):
             hypothesis = track.prediction(frame.stamp_ns) if (track is not None and self.hint) else None
-            estimate, error, solve_ms = self.solve(detection, [hypothesis] if hypothesis is not None else [])
+            if hypothesis is not None:
+                detection = replace(detection, hints=(hypothesis,))
+            result = self.pipeline.process_detection(detection)
+            solve_ms = result.solve_ms if result.solve_ms > 0 or result.ok else float('nan')
             if track is None:
-                outcomes.append(DetectionOutcome(detection.index, error=error or 'not tracked', solve_ms=solve_ms))
+                outcomes.append(DetectionOutcome(detection.index, error=result.error or 'not tracked',
+                                                 solve_ms=solve_ms))
                 continue
+            estimate = result.camera if result.ok else None
             update = self.trackers.update(track, frame.stamp_ns, estimate)
             if estimate is None:
-                outcomes.append(DetectionOutcome(detection.index, track.track_id, track.state, error=error,
-                                                 solve_ms=solve_ms, fused_coefficients=update.fused_coefficients))
+                outcomes.append(DetectionOutcome(detection.index, track.track_id, track.state,
+                                                 error=result.error or 'no camera estimate', solve_ms=solve_ms,
+                                                 fused_coefficients=update.fused_coefficients))
                 continue
             outcomes.append(DetectionOutcome(
                 detection.index, track.track_id, track.state, rotation=estimate.rotation, position=estimate.position,
@@ -184,7 +173,8 @@ def run_stream(stream, process, category: str = 'car') -> tuple[list, list]:
             record = {'frame': frame.index, 'time_s': frame.time_s, 'truth_id': item.track_id,
                       'age_s': frame.time_s - first_seen[item.track_id], 'depth_m': float(truth.position[2]),
                       'mean_shape_error_m': shape_error(np.ones(len(shapes)), truth.metric_coefficients, shapes),
-                      'observed': int(np.count_nonzero(item.observed)), 'true_inliers': int(np.count_nonzero(truth.inliers)),
+                      'observed': int(np.count_nonzero(item.observed)),
+                      'true_inliers': int(np.count_nonzero(truth.inliers)),
                       'track_id': None, 'error': 'no outcome', 'rotation_error_deg': float('inf'),
                       'shape_error_m': float('nan'), 'fused_shape_error_m': float('nan'), 'solve_ms': float('nan'),
                       'suspect': '', 'status': '', 'hinted': False, 'source': ''}
@@ -292,7 +282,8 @@ def summarize(streams: list) -> dict:
         'other_ms': {'median': percentile([f['other_ms'] for f in frames if f['detections']], 50),
                      'p99': percentile([f['other_ms'] for f in frames if f['detections']], 99)},
         'period_ms': period_ms,
-        'frames_within_period': float(np.mean([f['process_ms'] <= period_ms for f in frames])) if frames else float('nan'),
+        'frames_within_period': (float(np.mean([f['process_ms'] <= period_ms for f in frames])) if frames
+                                 else float('nan')),
         'core_load': busy_s / duration_s if duration_s > 0 else float('nan'),
         'catastrophic': len(catastrophic), 'catastrophic_flagged': len(flagged),
         'catastrophic_rate': len(catastrophic) / len(records) if records else float('nan'),
@@ -326,7 +317,8 @@ def run_setting(setting, rates, streams: int, duration_s: float, seed: int, mode
                          'trajectory': stream.config.trajectory, 'seed': stream.seed, 'cars': len(stream.cars)})
         summary = summarize(runs)
         summary['streams'] = [{'trajectory': r['trajectory'], 'seed': r['seed'], 'cars': r['cars'],
-                               **{k: v for k, v in summarize([r]).items() if k in ('catastrophic', 'identity', 'shape')}}
+                               **{k: v for k, v in summarize([r]).items()
+                                  if k in ('catastrophic', 'identity', 'shape')}}
                               for r in runs]
         by_rate[rate] = summary
         print(f'    {setting}{"" if hint else " (no hint)"} at {rate:g}: {summary["detections"]} detections, '
@@ -339,7 +331,8 @@ def _f(value, digits=3):
 
 
 def format_results(results: dict) -> str:
-    header = ['setting', 'out', 'dets', 'err', 'solve ms 50/99', 'track ms 50/99', 'frame ms 99', 'in period', 'load', 'rot>30 (flag)',
+    header = ['setting', 'out', 'dets', 'err', 'solve ms 50/99', 'track ms 50/99', 'frame ms 99', 'in period', 'load',
+              'rot>30 (flag)',
               'IDSW quiet/all', 'mean m', 'single m', 'fused 1s', 'fused 5s', 'ratio 1s/5s', 'per car 1s/5s']
     rows = []
     for name, by_rate in results.items():
@@ -368,6 +361,8 @@ def check_targets(results: dict) -> list:
             problems = []
             for age in FUSION_AGES_S:
                 ratio = s['shape'][f'fused_{age:g}s_over_single']
+                if not s['shape'][f'cars_{age:g}s']:
+                    continue                      # no car was seen that long
                 if not ratio <= TARGETS['fused_over_single_max']:
                     problems.append(f'fused/single after {age:g} s {_f(ratio, 2)} > {TARGETS["fused_over_single_max"]}')
             if rate <= TARGETS['catastrophic_max_up_to_rate'] + 1e-9 and s['catastrophic']:
@@ -382,14 +377,18 @@ def check_targets(results: dict) -> list:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--streams', type=int, default=None, help=f'streams per setting and rate (default {DEFAULT_STREAMS})')
-    parser.add_argument('--duration', type=float, default=None, help=f'seconds per stream (default {DEFAULT_DURATION_S:g})')
-    parser.add_argument('--settings', default=','.join(SETTINGS), help=f'comma-separated subset of {",".join(SETTINGS)}')
+    parser.add_argument('--streams', type=int, default=None,
+                        help=f'streams per setting and rate (default {DEFAULT_STREAMS})')
+    parser.add_argument('--duration', type=float, default=None,
+                        help=f'seconds per stream (default {DEFAULT_DURATION_S:g})')
+    parser.add_argument('--settings', default=','.join(SETTINGS),
+                        help=f'comma-separated subset of {",".join(SETTINGS)}')
     parser.add_argument('--rates', default=','.join(f'{r:g}' for r in DEFAULT_RATES), help='outlier rates')
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED)
     parser.add_argument('--no-baseline', action='store_true', help=f'skip the {BASELINE_SETTING} run without hints')
     parser.add_argument('--quick', action='store_true',
-                        help=f'{QUICK_STREAMS} stream of {QUICK_DURATION_S:g} s per setting and rate, streams_quick.json')
+                        help=f'{QUICK_STREAMS} stream of {QUICK_DURATION_S:g} s per setting and rate, '
+                             'streams_quick.json')
     parser.add_argument('--json', default=None, help='output path (default bench/results/streams[_quick].json)')
     args = parser.parse_args(argv)
     streams = args.streams if args.streams is not None else QUICK_STREAMS if args.quick else DEFAULT_STREAMS
@@ -427,10 +426,11 @@ def main(argv=None) -> int:
     print()
     print(format_results(results))
     print('out: outlier rate; err: detections without an estimate (rejected or a solver failure); solve ms: per\n'
-          'detection, median/p99; track ms: a frame\'s association and track updates (the frame without its solves),\n'
-          'median/p99 of frames with detections; frame ms 99: association + solves + updates of a frame, p99; in period: frames\n'
-          'done within 1/rate; load: busy time / stream time on this core; rot>30: published estimates with a\n'
-          'rotation error > 30 deg (flagged by the solver\'s suspicion or the track check); IDSW: identity switches\n'
+          'detection, median/p99; track ms: a frame\'s association and track updates (the frame without its\n'
+          'solves), median/p99 of frames with detections; frame ms 99: association + solves + updates of a frame,\n'
+          'p99; in period: frames done within 1/rate; load: busy time / stream time on this core; rot>30:\n'
+          'published estimates with a rotation error > 30 deg (flagged by the solver\'s suspicion or the track\n'
+          'check); IDSW: identity switches\n'
           'of the cars that never overlap another in the image / of all; mean: median shape error of the mean\n'
           'shape (the prior\'s centre), m; single: median single-frame shape error, m; fused 1s/5s: median over cars\n'
           'of the track\'s fused shape error 1 s / 5 s after the car\'s first detection, m; ratio: fused / single;\n'
@@ -448,7 +448,8 @@ def main(argv=None) -> int:
             print(f'  {count:5d}  {message}')
     report = {
         'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source': source_state(), 'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
+        'source': source_state(),
+        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
         'load_average': {'before': list(load_before), 'after': list(load_after)},
         'wall_s': time.perf_counter() - started, 'quick': args.quick, 'streams_per_rate': streams,
         'duration_s': duration, 'seed': args.seed, 'rates': rates,
@@ -459,15 +460,17 @@ def main(argv=None) -> int:
         'tracker': {k: v for k, v in vars(TrackerConfig()).items()},
         'pipeline': {'config': {k: v for k, v in vars(config).items() if k != 'intrinsics'},
                      'intrinsics': vars(config.intrinsics), 'ignored_parameters': ignored,
-                     'timing': 'perf_counter around CameraShapeSharp.solve (solve_ms) and around the whole frame '
-                               '(association, solves, updates: process_ms)'},
+                     'timing': 'DetectionResult.solve_ms (the pipeline\'s perf_counter around the solve) and '
+                               'perf_counter around the whole frame (association, process_detection, updates: '
+                               'process_ms)'},
         'metrics': {'catastrophic_deg': CATASTROPHIC_DEG, 'fusion_ages_s': FUSION_AGES_S,
                     'shape_error': 'shape_estimator.evaluation.shape_error (mean keypoint distance, m)',
                     'identity_switches': 'shape_estimator.tracking.identity_switches on (frame, truth track id, '
                                          'track id); non-overlapping: cars whose visible keypoints\' true image '
                                          'boxes never intersect another car\'s'},
         'targets': TARGETS,
-        'results': {name: {f'{rate:g}': summary for rate, summary in by_rate.items()} for name, by_rate in results.items()},
+        'results': {name: {f'{rate:g}': summary for rate, summary in by_rate.items()}
+                    for name, by_rate in results.items()},
     }
     written = write_results(path, report)
     print(f'\nwrote {written} ({time.perf_counter() - started:.0f} s)')

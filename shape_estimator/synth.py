@@ -429,7 +429,8 @@ class StreamConfig:
             if not (np.isfinite(value) and 0 <= value < 1):
                 raise ProblemError(name, f'must be in [0, 1), got {value!r}')
         if not -1 <= self.visibility_threshold < 1:
-            raise ProblemError('visibility_threshold', f'must be a cosine in [-1, 1), got {self.visibility_threshold!r}')
+            raise ProblemError('visibility_threshold',
+                               f'must be a cosine in [-1, 1), got {self.visibility_threshold!r}')
         if not -80 < self.camera_pitch_deg < 80 or not -45 <= self.camera_roll_deg <= 45:
             raise ProblemError('camera_pitch_deg', 'pitch must be in (-80, 80) degrees and roll in [-45, 45]')
         if int(self.min_visible) != self.min_visible or self.min_visible < 0:

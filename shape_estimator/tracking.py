@@ -133,7 +133,8 @@ class TrackerConfig:
         if self.confirm_hits > self.confirm_window:
             raise ProblemError('confirm_hits', f'{self.confirm_hits} hits cannot happen within a window of '
                                f'{self.confirm_window} rounds')
-        for name in ('max_coast_s', 'gate_px', 'gate_growth_s', 'velocity_window_s', 'max_rotation_deg', 'max_position_fraction',
+        for name in ('max_coast_s', 'gate_px', 'gate_growth_s', 'velocity_window_s', 'max_rotation_deg',
+                     'max_position_fraction',
                      'fusion_half_life_s'):
             value = getattr(self, name)
             if not (value > 0):           # inf allowed
@@ -362,7 +363,8 @@ class Track:
         self._tracker = tracker
 
     def __repr__(self) -> str:
-        return f'Track({self.track_id}, {self.category}, {self.state}, {len(self.poses)} poses, {len(self.terms)} fused)'
+        return (f'Track({self.track_id}, {self.category}, {self.state}, {len(self.poses)} poses, '
+                f'{len(self.terms)} fused)')
 
     @property
     def confirmed(self) -> bool:
@@ -740,6 +742,7 @@ def identity_switches(assignments) -> dict:
     return {'switches': switches, 'merges': merges, 'tracks_per_object': histories}
 
 
-__all__ = ['se3_exp', 'se3_log', 'se3_log_many', 'TrackerConfig', 'Tracker', 'Trackers', 'Track', 'TrackUpdate', 'FusionTerm', 'simplex_qp',
+__all__ = ['se3_exp', 'se3_log', 'se3_log_many', 'TrackerConfig', 'Tracker', 'Trackers', 'Track', 'TrackUpdate',
+           'FusionTerm', 'simplex_qp',
            'fuse_shape', 'fused_prior_weight', 'coefficient_variance',
            'identity_switches', 'TENTATIVE', 'CONFIRMED', 'DELETED']

@@ -130,10 +130,12 @@ def test_visibility_follows_the_pose_and_the_image(mixed):
             bearing = np.arctan2(centre[1], centre[0])
             relative = np.degrees(np.angle(np.exp(1j * (heading - bearing))))
             if abs(relative) < 20:                                        # driving away: we see its back
-                assert not any(detection.visible[NAMES.index(n)] for n in ('left_headlight_outer', 'right_headlight_outer'))
+                assert not any(detection.visible[NAMES.index(n)]
+                               for n in ('left_headlight_outer', 'right_headlight_outer'))
                 hidden_front += 1
             if abs(abs(relative) - 180) < 20:                              # coming toward us: its front
-                assert not any(detection.visible[NAMES.index(n)] for n in ('left_taillight_outer', 'right_taillight_outer'))
+                assert not any(detection.visible[NAMES.index(n)]
+                               for n in ('left_taillight_outer', 'right_taillight_outer'))
                 hidden_back += 1
     assert hidden_front > 20 and hidden_back > 20
 

@@ -529,7 +529,8 @@ def test_a_bad_frame_fades_and_leaves_the_window():
     # coefficients and the prior's mean (interior here), with the forgetting weights.
     for half_life in (np.inf, 0.5):
         weights = np.array([0.5 ** ((2.0 - t.stamp_s) / half_life) for t in [bad] + good])
-        expected = (1e3 * weights @ np.array([t.coefficients for t in [bad] + good]) + 1.0 / K) / (1e3 * weights.sum() + 1)
+        coefficients = np.array([t.coefficients for t in [bad] + good])
+        expected = (1e3 * weights @ coefficients + 1.0 / K) / (1e3 * weights.sum() + 1)
         np.testing.assert_allclose(fuse_shape([bad] + good, K, half_life_s=half_life), expected, atol=1e-9)
     with_bad = fuse_shape([bad] + good, K)
     faded = fuse_shape([bad] + good, K, half_life_s=0.5)

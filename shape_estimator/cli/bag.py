@@ -332,7 +332,8 @@ def synthesize_stream(output, model_file: str = DEFAULT_MODEL, category: str = '
                                             translation_px=scene.translation, inliers=scene.inliers,
                                             observed=item.observed))
                 results.append(DetectionResult(index=index, category=category, solver='ground_truth',
-                                               position=scene.position if metric else np.array([*scene.translation, 0.0]),
+                                               position=(scene.position if metric
+                                                         else np.array([*scene.translation, 0.0])),
                                                quaternion=Rotation.from_matrix(scene.rotation).as_quat(),
                                                coefficients=scene.metric_coefficients, metric=metric))
             truth_data = TruthFrame(stamp_ns=stamp_ns, frame=frame.index, outlier_rate=config.outlier_rate,
@@ -557,19 +558,23 @@ def parse_args(argv):
     synth.add_argument('--outlier-rates', default=None,
                        help='independent views: comma-separated outlier rates, swept in order '
                             f'(default {",".join(f"{r:g}" for r in DEFAULT_OUTLIER_RATES)})')
-    synth.add_argument('--frames-per-rate', type=int, default=None, help='independent views: frames per rate (default 10)')
+    synth.add_argument('--frames-per-rate', type=int, default=None,
+                       help='independent views: frames per rate (default 10)')
     synth.add_argument('--rate', type=float, default=None,
                        help=f'frames per second (default {SWEEP_RATE_HZ:g}; with --trajectory {STREAM_RATE_HZ:g})')
-    synth.add_argument('--detections', type=int, default=None, help='independent views: detections per frame (default 1)')
+    synth.add_argument('--detections', type=int, default=None,
+                       help='independent views: detections per frame (default 1)')
     synth.add_argument('--seed', type=int, default=0)
     synth.add_argument('--camera', default='perspective', choices=('perspective', 'weak'))
     synth.add_argument('--rotation', default=None, choices=('road', 'uniform'), help='independent views (default road)')
     synth.add_argument('--noise-px', type=float, default=1.0)
     synth.add_argument('--missing-rate', type=float, default=0.0)
-    synth.add_argument('--depth', type=float, default=None, help='independent views: object distance in metres (default 15)')
+    synth.add_argument('--depth', type=float, default=None,
+                       help='independent views: object distance in metres (default 15)')
     synth.add_argument('--outlier-region', default='image', choices=('image', 'bbox'),
                        help='outliers uniform in the image or in the bounding box of the true keypoints')
-    stream = synth.add_argument_group('smooth streams (shape_estimator.synth.StreamConfig; instead of independent views)')
+    stream = synth.add_argument_group('smooth streams (shape_estimator.synth.StreamConfig; instead of independent '
+                                      'views)')
     stream.add_argument('--trajectory', default=None, choices=STREAM_TRAJECTORIES,
                         help='cars moving on the road: pass, turn, stop_and_go, circle, or mixed (one of the '
                              'first three per car); without it, independent views (the sweep of --outlier-rates)')
@@ -640,7 +645,8 @@ def command_synth(args) -> int:
 
 
 def command_synth_stream(args) -> int:
-    sweep_only = [name for name, value in (('--outlier-rates', args.outlier_rates), ('--frames-per-rate', args.frames_per_rate),
+    sweep_only = [name for name, value in (('--outlier-rates', args.outlier_rates),
+                                           ('--frames-per-rate', args.frames_per_rate),
                                            ('--detections', args.detections), ('--rotation', args.rotation),
                                            ('--depth', args.depth)) if value is not None]
     if sweep_only:
@@ -651,7 +657,8 @@ def command_synth_stream(args) -> int:
         summary = synthesize_stream(
             args.output, model_file=args.model, category=args.category, input_type=args.input_type, seed=args.seed,
             storage=args.storage, overwrite=args.overwrite, start_stamp_ns=args.start_stamp_ns, progress=True,
-            trajectory=args.trajectory, duration_s=args.duration, rate_hz=STREAM_RATE_HZ if args.rate is None else args.rate,
+            trajectory=args.trajectory, duration_s=args.duration,
+            rate_hz=STREAM_RATE_HZ if args.rate is None else args.rate,
             cars=args.cars, speed_mps=args.speed, camera=args.camera, image_width=args.width, image_height=args.height,
             fx=args.fx, fy=args.fy, camera_height_m=args.camera_height, camera_pitch_deg=args.camera_pitch,
             noise_px=args.noise_px, outlier_rate=args.outlier_rate, outlier_region=args.outlier_region,
