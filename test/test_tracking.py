@@ -19,6 +19,7 @@ from shape_estimator.detections import Detection
 from shape_estimator.evaluation import shape_error
 from shape_estimator.models import load_model
 from shape_estimator.perspective import CameraShapeSharp, Hypothesis, reflection_twins
+from shape_estimator.problem import ProblemError
 from shape_estimator.resources import resolve_share_path
 from shape_estimator.rotations import exp_so3, rotation_angle_deg
 from shape_estimator.synth import StreamConfig, generate_stream, road_rotation
@@ -285,7 +286,8 @@ def tracked(stream, solver, frames, tracker=None):
 
 def test_the_prediction_repairs_a_frame_the_solver_gets_wrong_alone():
     # 40 % outliers on 12 observed keypoints, 30 m away: frame 48 of this stream is one where
-    # the solver alone ends 150 deg off (its P3P and affine consensus lock onto outliers).
+    # the solver alone finds no pose with 4 inliers (before 2a5332c: it ended 156 deg off, its P3P
+    # and affine consensus locked onto outliers).
     stream = generate_stream(CAR, StreamConfig(trajectory='turn', cars=1, duration_s=8.0, rate_hz=10.0,
                                                outlier_rate=0.4), seed=0)
     solver = shipped_solver()
@@ -294,12 +296,18 @@ def test_the_prediction_repairs_a_frame_the_solver_gets_wrong_alone():
     frame = stream.frames[48]
     (detection, track), = tracker.associate(stamp_ns(frame), detections_of(frame))
     item = frame.detections[0]
-    alone = solve(solver, item)
-    assert rotation_angle_deg(alone.rotation, item.truth.rotation) > 90, 'the solver alone got this frame right'
-    assert 'rotation' in track.consistency(stamp_ns(frame), alone)           # the check catches it
+    try:
+        alone = solve(solver, item)
+    except ProblemError:
+        alone = None                                                        # no answer without the track
+    if alone is not None:
+        assert rotation_angle_deg(alone.rotation, item.truth.rotation) > 90, 'the solver alone got this frame right'
+        assert 'rotation' in track.consistency(stamp_ns(frame), alone)       # the check catches it
     hinted = solve(solver, item, [track.prediction(stamp_ns(frame))])
     assert rotation_angle_deg(hinted.rotation, item.truth.rotation) < 5
-    assert hinted.cost < alone.cost                                         # on the frame's own robust cost
+    assert np.count_nonzero(hinted.weak.inliers & ~item.truth.inliers) == 0
+    if alone is not None:
+        assert hinted.cost < alone.cost                                     # on the frame's own robust cost
     assert tracker.update(track, stamp_ns(frame), hinted).status == ''
 
 
