@@ -697,7 +697,7 @@ class CameraShapeSharp:
         prior_weight = self.prior_weight(self.noise_bound / 3.0)
         noise_used = self.noise_bound / 3.0
         for _ in range(PRIOR_ROUNDS if self.shape_prior > 0 else 0):
-            noise_px = self._noise_level(best)
+            noise_px = self._noise_level(best, prior_weight, camera, problem.weights)
             if abs(noise_px - noise_used) <= 0.1 * noise_used:
                 break                          # the prior's weight would change by < 20 %
             noise_used, prior_weight = noise_px, self.prior_weight(noise_px)
@@ -705,11 +705,18 @@ class CameraShapeSharp:
                                     keypoints, visible, camera, fit_shape=True, noise_px=noise_px)
         return self._estimate(problem, best, camera, suspect, start, prior_weight)
 
-    def _noise_level(self, fit: RobustFit) -> float:
-        """The pixel noise sigma the fit's inlier residuals imply: 2 n equations less the 6 pose
-        and K - 1 shape unknowns; with no redundancy left, the prior's sigma noise_bound / 3."""
-        redundancy = 2 * int(np.count_nonzero(fit.inliers)) - 5 - self.basis.shape[0]
-        if redundancy <= 0:
+    def _noise_level(self, fit: RobustFit, prior_weight: float, camera: ImageModel, weights) -> float:
+        """The pixel noise sigma the fit's inlier residuals imply: their squares over 2 n
+        equations less the 6 pose unknowns and the shape's effective number of them under the
+        prior, trace(H (H + lambda I)^-1) with H the data's information about c (a ridge
+        regression's degrees of freedom; counting all K - 1 overstated the noise 2-3 times on
+        car streams); with no redundancy left, the prior's sigma noise_bound / 3."""
+        information, _ = shape_information(fit.fit, np.where(fit.inliers, weights, 0.0), self.basis, camera)
+        eigenvalues = np.clip(np.linalg.eigvalsh(information), 0.0, None)
+        shape_unknowns = float(np.sum(eigenvalues / (eigenvalues + prior_weight))) if prior_weight > 0 else \
+            float(self.basis.shape[0] - 1)
+        redundancy = 2 * int(np.count_nonzero(fit.inliers)) - 6 - min(shape_unknowns, self.basis.shape[0] - 1)
+        if redundancy <= 1.0:
             return self.noise_bound / 3.0
         return float(np.sqrt(np.sum(fit.fit.residual_norms_sq()[fit.inliers]) / redundancy))
 
