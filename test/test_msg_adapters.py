@@ -327,8 +327,7 @@ def test_default_params_file_and_docs_match_the_declared_parameters():
     repo = Path(__file__).resolve().parent.parent
     values = yaml.safe_load((repo / 'config' / 'params.yaml').read_text())['/**']['ros__parameters']
     assert values == {name: default for name, (default, _) in PARAMETERS.items()}
-    node_section = (repo / 'README.md').read_text().split('## The ROS 2 node', 1)[1]
-    table = node_section.split('### Parameters', 1)[1].split('\n## ', 1)[0]
+    table = (repo / 'docs' / 'node.md').read_text().split('\n## Parameters', 1)[1].split('\n## ', 1)[0]
     documented = {name for row in re.findall(r'^\| (`[^|]+`) \|', table, re.M) for name in re.findall(r'`(\w+)`', row)}
     assert documented == set(PARAMETERS)
     for name, (_, descriptor) in PARAMETERS.items():
