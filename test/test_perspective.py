@@ -220,7 +220,7 @@ def test_the_shape_prior_beats_the_mean_shape_and_no_prior():
     errors = {1.0: [], 0.0: [], 'mean': []}
     solvers = {weight: CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=INTRINSICS, shape_prior=weight,
                                         certify_evaluations=0, sdp_fallback=False) for weight in (1.0, 0.0)}
-    for seed in range(12):
+    for seed in range(30):
         scene = car_view(200 + seed, depth=12.0, noise_px=1.5, outlier_rate=0.3)
         true_shape = scene.truth.shape
         for weight, solver in solvers.items():
