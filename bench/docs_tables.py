@@ -464,7 +464,7 @@ def status_table() -> str:
         size = next(iter(sharp['cells']))
         worst = list(sharp['cells'][size])[-1]
         summary = sharp['cells'][size][worst]['summary']
-        rows.append([f'Shape#, K = {size}, N = 100, {_percent(float(worst))} outliers',
+        rows.append([f"Shape#, K = {size}, N = {sharp['config']['num_keypoints']}, {_percent(float(worst))} outliers",
                      f"rotation error {summary['shape_sharp']['rotation_error_deg']:.2g}° (median), "
                      f"{_percent(summary['shape_sharp']['success_rate'])} within 1°, certified "
                      f"{_percent(summary['shape_sharp']['certified_rate'])}",
@@ -487,7 +487,9 @@ def status_table() -> str:
         ours, peer = methods('pipeline', 0, 0.5), methods('pnp_mean', 0, 0.5)
         ours_hard, peer_hard = methods('pipeline', 0.6, 1), methods('pnp_mean', 0.6, 1)
         views = f"{len(pnp['results'])} settings, {pnp['views_per_rate']} views per outlier rate"
-        rows.append([f'Car views through a 1000 px camera ({views}), 0-50 % outliers: rotation error, medians',
+        focal = next(iter(pnp['settings'].values())).get('fx')
+        camera = f'a {focal:g} px camera' if focal else 'a camera'
+        rows.append([f'Car views through {camera} ({views}), 0-50 % outliers: rotation error, medians',
                      _span([m['rotation_deg']['median'] for m in ours], lambda v: f'{v:.1f}', '°'),
                      'solvePnPRansac on the mean car: '
                      + _span([m['rotation_deg']['median'] for m in peer], lambda v: f'{v:.1f}', '°'),
