@@ -37,6 +37,10 @@
     # normalized: c / sum(c), sums to 1 (exemplar models); weak_perspective: c as estimated.
     coefficient_output: normalized
 
+    # Object tracks: track ids, a shape fused per track, the track's prediction as an extra start.
+    tracking: true
+    track_persistent_ids: false # true: PointCloud2 detection ids persist across frames
+
     # Online behaviour.
     queue_depth: 1              # frames waiting for the solver; the oldest is dropped when full
     solver_processes: 2         # worker processes solving frames in parallel (one per core); 0: in the node

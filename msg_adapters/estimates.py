@@ -78,6 +78,8 @@ def certificate_values(result: DetectionResult, pose_index: int | None = None) -
         values['depth'] = float(result.depth)
     if result.suspect is not None:     # the estimator's own assessment (shape_sharp)
         values['suspect'] = result.suspect
+    if result.track_id:
+        values['track_id'] = result.track_id
     values['coefficients'] = ' '.join(repr(float(c)) for c in result.coefficients)
     if estimate.inliers is not None:   # one '0'/'1' per keypoint, for inlier precision and recall
         values['inlier_mask'] = ''.join('1' if inlier else '0' for inlier in estimate.inliers)

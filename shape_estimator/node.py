@@ -58,6 +58,7 @@ from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, Dete
                                       FrameResult, PipelineConfig, load_models)
 from shape_estimator.problem import ProblemError
 from shape_estimator.solvers import SOLVERS
+from shape_estimator.tracking import CONFIRMED, TrackerConfig, Trackers
 
 NODE_NAME = 'shape_estimator'
 INPUT_QOS = ('best_effort', 'reliable')
@@ -125,6 +126,11 @@ PARAMETERS = {
     'shape_prior': _floating('shape_sharp: weight of the prior toward the category mean shape (1: coefficients '
                              'spread as if drawn uniformly on the simplex; 0: none, the estimate can then be '
                              'certified on noisy data).', 0.0, 1e6, 1.0),
+    'tracking': _plain('Follow objects across frames: each estimate carries its track id and the shape '
+                       'fused over the track, the track\'s prediction is an extra start for the solver, '
+                       'and an estimate far from it is published as WARN.', True),
+    'track_persistent_ids': _plain('The input\'s detection ids (PointCloud2 field detection) persist '
+                                   'across frames: associate by them instead of by keypoint distance.', False),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
     'score_to_weight': _plain(f'Score -> weight mapping: {", ".join(SCORE_TO_WEIGHT)}.', 'binary'),
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
@@ -169,6 +175,7 @@ class PendingFrame:
     stamp_ns: int            # header stamp, or the node clock at reception when there is none
     received: float          # time.monotonic() at reception
     epoch: int = 0           # EstimatorCore._epoch at reception: stale once the node was deactivated
+    tracks: tuple = ()       # per detection its Track (or None), when the node tracks objects
 
 
 class Health:
@@ -290,6 +297,8 @@ class EstimatorCore:
             self._builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='shape_estimator_build')
         self._blas_node = limit_blas_threads(values['blas_threads'])   # and what the build loaded
         self._frames = collections.deque(maxlen=values['queue_depth'])
+        self._trackers = None                                     # Trackers of the active models (tracking on)
+        self._trackers_made_for = None                            # (models, TrackerConfig) they were made for
         self._name_prefix = self.node.get_fully_qualified_name()
         self._restarts_reported = 0
 
@@ -544,7 +553,7 @@ class EstimatorCore:
             if self._stop.is_set():
                 return
             self._fatal = f'worker thread failed: {type(error).__name__}: {error}'
-            self._logger.fatal(self._fatal)
+            self._logger.fatal(self._fatal + '\n' + traceback.format_exc())
             self._stop.set()
             try:
                 self.node.context.try_shutdown()
@@ -553,14 +562,56 @@ class EstimatorCore:
 
     def _take(self, processes: int = 1):
         """(pending, spec, pipeline, values) of the next frames, at most ``processes``; counts
-        them in flight. Call with self._lock held."""
+        them in flight; with tracking, associates their detections with the tracks (in frame
+        order) and gives each the prediction of its track as a hint. Call with self._lock held."""
         taken = []
         while self._frames and len(taken) < processes:
-            pending = self._frames.popleft()
+            pending = self._tracked(self._frames.popleft(), self._active, self._values)
             with self._health.lock:
                 self._health.in_flight += 1
             taken.append((pending, self._active, self._pipeline, self._values))
         return taken
+
+    def _tracked(self, pending: PendingFrame, spec: PipelineSpec, values) -> PendingFrame:
+        if not values['tracking']:
+            return pending
+        config = TrackerConfig(persistent_ids=bool(values['track_persistent_ids']),
+                               shape_prior=spec.config.shape_prior)
+        made_for = self._trackers_made_for
+        if self._trackers is None or made_for[0] is not spec.models or made_for[1] != config:
+            self._trackers = Trackers(spec.models, spec.config.intrinsics, config)   # new models: new tracks
+            self._trackers_made_for = (spec.models, config)
+        self._trackers.set_intrinsics(spec.config.intrinsics)
+        pairs = self._trackers.associate(pending.stamp_ns, pending.frame.detections)
+        detections = []
+        for detection, track in pairs:
+            hint = track.prediction(pending.stamp_ns) if track is not None else None
+            detections.append(dataclasses.replace(detection, hints=(hint,)) if hint is not None else detection)
+        return dataclasses.replace(pending, frame=dataclasses.replace(pending.frame, detections=detections),
+                                   tracks=tuple(track for _, track in pairs))
+
+    def _with_tracks(self, result: FrameResult, pending: PendingFrame, spec: PipelineSpec) -> FrameResult:
+        """The frame's results with their track ids and fused shapes; a frame estimate far from
+        its track's prediction becomes suspect (WARN). In frame order, like the association."""
+        if not pending.tracks or self._trackers is None:
+            return result
+        results = []
+        for detection, track in zip(result.results, pending.tracks):
+            if track is None:
+                results.append(detection)
+                continue
+            update = self._trackers.update(track, pending.stamp_ns, detection.camera if detection.ok else None)
+            changes = {'track_id': str(update.track_id)}
+            if detection.ok and update.fused_coefficients is not None:
+                fused = np.asarray(update.fused_coefficients, dtype=float)
+                changes['fused_coefficients'] = (fused if detection.camera is None or
+                                                 spec.config.coefficient_output == 'normalized'
+                                                 else fused * detection.scale)
+            if detection.ok and update.status and update.state == CONFIRMED:   # a tentative track vetoes nothing
+                previous = detection.suspect or ''
+                changes['suspect'] = (f'{previous}; ' if previous else '') + update.status
+            results.append(dataclasses.replace(detection, **changes))
+        return dataclasses.replace(result, results=results)
 
     def _work(self):
         while not self._stop.is_set():
@@ -658,6 +709,8 @@ class EstimatorCore:
         self._answer(pending, publish, count)
 
     def _publish_result(self, result, pending: PendingFrame, spec: PipelineSpec, values):
+        result = self._with_tracks(result, pending, spec)
+
         def publish():
             errors = [r for r in result.results if not r.ok]
             if errors:

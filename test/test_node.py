@@ -102,7 +102,7 @@ def send_until(estimator, message, applied, timeout_s=TIMEOUT_S):
 def float_node(peer, model_files):
     estimator = Estimator(peer, 'estimator_float', Float32MultiArray, dict(
         categories=['toy', 'car'], model_files=[model_files['toy'], model_files['car']], default_category='toy',
-        noise_bound=3.0))
+        noise_bound=3.0, tracking=False))            # independent random views, not one object's stream
     yield estimator
     estimator.process.close()
 
@@ -332,7 +332,7 @@ def test_polygon_stamped_waits_for_camera_info_then_metric(polygon_node):
 def process_node(peer, model_files):
     estimator = Estimator(peer, 'estimator_processes', PolygonStamped, dict(
         input_type='polygon_stamped', categories=['toy'], model_files=[model_files['toy']], default_category='toy',
-        noise_bound=3.0, solver_processes=2, queue_depth=10))
+        noise_bound=3.0, solver_processes=2, queue_depth=10, tracking=False))   # independent random views
     yield estimator
     estimator.process.close()
 

@@ -192,3 +192,30 @@ def test_intrinsics_parameters_serve_until_the_first_camera_info(peer, toy_file)
         assert abs(poses.poses[0].position.z - scene.truth.position[2]) < 0.05 * scene.truth.position[2]
     finally:
         estimator.process.close()
+
+
+@pytest.mark.parametrize('tracking', [True, False])
+def test_a_stream_of_one_object_keeps_one_track_id(peer, toy_file, tracking):
+    """Frames of one object 0.1 s apart: with tracking every estimate after the first names the
+    same track (status value track_id); without, none does."""
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=800.0, cx=300.0, cy=250.0, noise_px=0.0)
+    estimator = Estimator(peer, f'outputs_tracks_{int(tracking)}', PolygonStamped, toy_parameters(
+        toy_file, input_type='polygon_stamped', fx=800.0, fy=800.0, cx=300.0, cy=250.0, tracking=tracking))
+    try:
+        scene = generate_scene(TOY, config, 43)
+        rng = np.random.default_rng(0)
+        track_ids = []
+        for frame_number in range(6):
+            keypoints = scene.keypoints + rng.normal(0.0, 0.5, size=scene.keypoints.shape)
+            message = polygon_stamped_from_frame(Frame(1_000_000_000 + frame_number * 100_000_000, 'cam',
+                                                       [Detection.create('toy', keypoints, scene.weights, 0)]))
+            certificates = estimator.send(message)[0]
+            values = status_values(certificates.status[0])
+            assert values['metric'] == 'true', certificates.status[0].message
+            track_ids.append(values.get('track_id'))
+        if tracking:
+            assert track_ids[0] is not None and len(set(track_ids)) == 1, track_ids
+        else:
+            assert track_ids == [None] * 6
+    finally:
+        estimator.process.close()
