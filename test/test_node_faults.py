@@ -13,30 +13,15 @@ from geometry_msgs.msg import PolygonStamped
 
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import polygon_stamped_from_frame
-from ros_testing import (TIMEOUT_S, Estimator, NodeProcess, TestPeer, alive, cmdline, descendants, toy_model,
+from ros_testing import (TIMEOUT_S, Estimator, NodeProcess, alive, cmdline, descendants, toy_model,
                          wait_until, worker_pids)
 from shape_estimator.detections import Detection, Frame
-from shape_estimator.models import save_model
 from shape_estimator.synth import SceneConfig, generate_scene
 
 pytestmark = pytest.mark.ros
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 TOY = toy_model(0)
 SCENES = [generate_scene(TOY, SceneConfig(camera='weak'), seed) for seed in range(5)]
-
-
-@pytest.fixture(scope='module')
-def toy_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp('models') / 'toy.yaml'
-    save_model(TOY, path)
-    return str(path)
-
-
-@pytest.fixture(scope='module')
-def peer():
-    participant = TestPeer('test_node_faults_peer')
-    yield participant
-    participant.close()
 
 
 def toy_parameters(toy_file, **overrides):

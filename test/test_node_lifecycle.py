@@ -32,10 +32,9 @@ from visualization_msgs.msg import MarkerArray
 from msg_adapters import typed as typed_messages
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import polygon_stamped_from_frame
-from ros_testing import (NodeProcess, TestPeer, alive, cmdline, descendants, ros_environment, toy_model, wait_until,
+from ros_testing import (NodeProcess, alive, cmdline, descendants, ros_environment, toy_model, wait_until,
                          worker_pids)
 from shape_estimator.detections import Detection, Frame
-from shape_estimator.models import save_model
 from shape_estimator.synth import SceneConfig, generate_scene
 
 pytestmark = pytest.mark.ros
@@ -46,20 +45,6 @@ TRANSITION_S = 60.0      # configure starts the solver processes: seconds when t
 QUIET_S = 1.5            # how long "nothing is published" is watched after the node saw the frame
 OUTPUTS = {'poses': PoseArray, 'coefficients': Float64MultiArray, 'certificates': DiagnosticArray,
            'markers': MarkerArray, 'estimates': typed_messages.message_type()}
-
-
-@pytest.fixture(scope='module')
-def toy_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp('models') / 'toy.yaml'
-    save_model(TOY, path)
-    return str(path)
-
-
-@pytest.fixture(scope='module')
-def peer():
-    participant = TestPeer('test_node_lifecycle_peer')
-    yield participant
-    participant.close()
 
 
 def toy_parameters(toy_file, **overrides):

@@ -17,29 +17,14 @@ from std_msgs.msg import Float32MultiArray
 from msg_adapters.camera_info import camera_info_from_intrinsics
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import float32_multi_array_from_frame, polygon_stamped_from_frame
-from ros_testing import TIMEOUT_S, Estimator, TestPeer, toy_model, wait_until
+from ros_testing import TIMEOUT_S, Estimator, toy_model, wait_until
 from shape_estimator.detections import Detection, Frame
-from shape_estimator.models import save_model
 from shape_estimator.synth import SceneConfig, generate_scene
 
 pytestmark = pytest.mark.ros
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 TOY = toy_model(0)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-@pytest.fixture(scope='module')
-def toy_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp('models') / 'toy.yaml'
-    save_model(TOY, path)
-    return str(path)
-
-
-@pytest.fixture(scope='module')
-def peer():
-    participant = TestPeer('test_node_outputs_peer')
-    yield participant
-    participant.close()
 
 
 def toy_parameters(toy_file, **overrides):
