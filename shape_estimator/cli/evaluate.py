@@ -195,13 +195,8 @@ def live_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]
             coefficients.append((message.timestamp_ns, _deserialize(message)))
         elif message.topic == certificates_topic:
             certificates.append((message.timestamp_ns, _deserialize(message)))
-        elif message.topic == contents.input_topic:
-            inputs.append(message.timestamp_ns if headerless else
-                          (_stamp_ns(_deserialize(message).header), message.timestamp_ns))
-        elif message.topic == '/diagnostics':
-            for status in _deserialize(message).status:
-                if status.name == f'{contents.node}: health':
-                    health = {kv.key: kv.value for kv in status.values}
+        else:
+            health = _input_or_health(message, contents, headerless, inputs, health)
     rows_by_pose = _pair_coefficients(poses, coefficients)
     poses_by_stamp = {_stamp_ns(p.header): (p, rows) for (_, p), rows in zip(poses, rows_by_pose)}
     input_received = {} if headerless else {stamp: received for stamp, received in inputs}
@@ -224,6 +219,21 @@ def live_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]
         latency = (received - sent) / 1e6 if sent is not None else float('nan')
         frames.append(EstimatedFrame(stamp, tuple(detections), latency))
     return frames, {'health': health, 'inputs_seen': len(inputs) if contents.input_topic in contents.topics else None}
+
+
+def _input_or_health(message, contents: BagContents, headerless: bool, inputs: list, health: dict) -> dict:
+    """What both readers of the node's outputs take from the other recorded topics: an input
+    message's stamps (appended to ``inputs``: the bag time alone for header-less inputs, else
+    (header stamp, bag time)); returns the node's latest health report (``health`` unchanged
+    for other messages)."""
+    if message.topic == contents.input_topic:
+        inputs.append(message.timestamp_ns if headerless else
+                      (_stamp_ns(_deserialize(message).header), message.timestamp_ns))
+    elif message.topic == '/diagnostics':
+        for status in _deserialize(message).status:
+            if status.name == f'{contents.node}: health':
+                health = {kv.key: kv.value for kv in status.values}
+    return health
 
 
 def _slot_keys(array) -> set:
@@ -249,13 +259,8 @@ def typed_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict
             except Exception as error:   # rosbags raises several types on a definition mismatch
                 raise BagError(f'{topic}: message at {message.timestamp_ns} does not match the '
                                f'{FRAME_MSGTYPE} definition ({type(error).__name__}: {error})') from None
-        elif message.topic == contents.input_topic:
-            inputs.append(message.timestamp_ns if headerless else
-                          (_stamp_ns(_deserialize(message).header), message.timestamp_ns))
-        elif message.topic == '/diagnostics':
-            for status in _deserialize(message).status:
-                if status.name == f'{contents.node}: health':
-                    health = {kv.key: kv.value for kv in status.values}
+        else:
+            health = _input_or_health(message, contents, headerless, inputs, health)
     input_received = {} if headerless else {stamp: received for stamp, received in inputs}
     frames = []
     for received, array in estimates:
