@@ -40,6 +40,8 @@
     # Object tracks: track ids, a shape fused per track, the track's prediction as an extra start.
     tracking: true
     track_persistent_ids: false # true: PointCloud2 detection ids persist across frames
+    background_certify_evaluations: 0   # > 0: certify each track's newest frame in a background process
+                                        # with this search budget, published on ~/certified. Read-only.
 
     # Online behaviour.
     queue_depth: 1              # frames waiting for the solver; the oldest is dropped when full

@@ -58,6 +58,7 @@ from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, Dete
                                       FrameResult, PipelineConfig, load_models)
 from shape_estimator.problem import ProblemError
 from shape_estimator.solvers import SOLVERS
+from shape_estimator.perspective import Hypothesis
 from shape_estimator.tracking import CONFIRMED, TrackerConfig, Trackers
 
 NODE_NAME = 'shape_estimator'
@@ -68,6 +69,7 @@ LATENCY_WINDOW = 200       # frames over which the health report's percentiles a
 RELIABLE_INPUT_DEPTH = 100
 STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, never for a solve
 WORKER_THREAD = 'shape_estimator_worker'
+BACKGROUND_NICENESS = 10   # the background certificate process runs on the cores the solves leave
 # Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
 # delivers the answer of the shutdown transition (and its transition event).
 FINALIZED_LINGER_S = 0.25
@@ -129,6 +131,11 @@ PARAMETERS = {
     'tracking': _plain('Follow objects across frames: each estimate carries its track id and the shape '
                        'fused over the track, the track\'s prediction is an extra start for the solver, '
                        'and an estimate far from it is published as WARN.', True),
+    'background_certify_evaluations': _integer(
+        'Certificates beside the estimates: with tracking, the newest frame of each track (the track '
+        'certified longest ago first) is solved again in one low-priority process with this certificate '
+        'search budget, its estimate as the first start, and published on ~/certified with that frame\'s '
+        'stamp and track id; one job per track at most, nothing waits for it. 0 = off.', 0, 100000, 0, True),
     'track_persistent_ids': _plain('The input\'s detection ids (PointCloud2 field detection) persist '
                                    'across frames: associate by them instead of by keypoint distance.', False),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
@@ -263,6 +270,13 @@ class EstimatorCore:
         self._pool = None
         self._builder = None
         self._worker = None
+        self._certifier = None                                    # the background certificate process
+        self._certify_lock = threading.Lock()                     # the jobs below
+        self._certify_jobs = {}                                   # track id -> (PendingFrame, Detection, spec)
+        self._certify_running = None                              # the job in the certifier, or None
+        self._certify_spec = (None, None)                         # (active spec, its certifying spec)
+        self._last_certified = {}                                 # track id -> (time.monotonic(), certified)
+        self._background_certified = 0
         try:
             self._start()
         except BaseException:
@@ -308,6 +322,10 @@ class EstimatorCore:
         self._certificates = output(DiagnosticArray, '~/certificates')
         self._markers = output(MarkerArray, '~/markers')
         self._estimates = output(typed_messages.message_type(), '~/estimates')
+        if values['background_certify_evaluations'] > 0:
+            self._certified = output(typed_messages.message_type(), '~/certified')
+            self._certifier = ProcessPool(1, threads=values['blas_threads'], nice=BACKGROUND_NICENESS)
+            self._certifier.warm_up()
         # The health report is no output: it is published whenever the pipeline exists (the
         # lifecycle node's report says whether it is active).
         self._diagnostics = self._own(self.node.destroy_publisher,
@@ -710,6 +728,8 @@ class EstimatorCore:
 
     def _publish_result(self, result, pending: PendingFrame, spec: PipelineSpec, values):
         result = self._with_tracks(result, pending, spec)
+        if self._certifier is not None:
+            self._queue_certificates(result, pending, spec)
 
         def publish():
             errors = [r for r in result.results if not r.ok]
@@ -726,6 +746,62 @@ class EstimatorCore:
             for detection in result.results:
                 health.detections[LEVEL_NAMES[estimate_messages.level_of(detection)]] += 1
         self._answer(pending, publish, count)
+
+    # ------------------------------------------------------------------ background certificates
+    def _queue_certificates(self, result: FrameResult, pending: PendingFrame, spec: PipelineSpec) -> None:
+        """Keep, per track, the newest estimated detection as a certification job (it replaces
+        the track's older one: the queue never holds more than one job per track)."""
+        with self._certify_lock:
+            for detection, estimated in zip(pending.frame.detections, result.results):
+                if estimated.ok and estimated.track_id and estimated.camera is not None:
+                    camera = estimated.camera
+                    start = Hypothesis('published estimate', camera.rotation, camera.position, camera.coefficients)
+                    job = dataclasses.replace(detection, hints=(start,))
+                    self._certify_jobs[estimated.track_id] = (pending, job, spec)
+        self._dispatch_certificate()
+
+    def _dispatch_certificate(self) -> None:
+        """Hand the job of the track certified longest ago (never certified first) to the
+        certifier, when it is idle."""
+        with self._certify_lock:
+            if self._certify_running is not None or not self._certify_jobs or self._stop.is_set():
+                return
+            track_id = min(self._certify_jobs, key=lambda t: self._last_certified.get(t, (-1.0, False))[0])
+            pending, detection, spec = self._certify_jobs.pop(track_id)
+            active, certifying = self._certify_spec
+            if active is not spec:
+                certifying = PipelineSpec(spec.models, dataclasses.replace(
+                    spec.config, certify_evaluations=int(self._values['background_certify_evaluations']),
+                    sdp_fallback=False))
+                self._certify_spec = (spec, certifying)
+            self._certify_running = (track_id, pending)
+        frame = dataclasses.replace(pending.frame, detections=[detection])
+        try:
+            future = self._certifier.submit(certifying, frame)
+        except RuntimeError:                  # stopped
+            return
+        future.add_done_callback(self._on_certificate)
+
+    def _on_certificate(self, future) -> None:
+        with self._certify_lock:
+            (track_id, pending), self._certify_running = self._certify_running, None
+        try:
+            result = future.result()
+        except Exception as error:            # noqa: B902 - a failed certification only skips this job
+            self._logger.warning(f'background certificate of track {track_id} failed: {error}',
+                                 throttle_duration_sec=self._values['log_throttle_s'])
+        else:
+            results = [dataclasses.replace(r, track_id=track_id) for r in result.results]
+            certified = any(r.certified for r in results)
+            with self._publish_lock:
+                if pending.epoch == self._epoch:
+                    self._publish(self._certified, typed_messages.estimates_message(
+                        dataclasses.replace(result, results=results), pending.stamp_ns,
+                        self._certify_spec[1].config.coefficient_output))
+            with self._certify_lock:
+                self._last_certified[track_id] = (time.monotonic(), certified)
+                self._background_certified += int(certified)
+        self._dispatch_certificate()
 
     def _publish_messages(self, result, pending: PendingFrame, spec: PipelineSpec, values):
         stamp_ns = pending.stamp_ns
@@ -760,6 +836,14 @@ class EstimatorCore:
         if self._use_camera_info:
             values['camera_info_received'] = self._camera_intrinsics is not None
         values['blas_threads_node'] = max(self._blas_node.values(), default=0)
+        if self._certifier is not None:
+            with self._certify_lock:
+                now = time.monotonic()
+                ages = [now - seen for seen, certified in self._last_certified.values() if certified]
+                values['background_certified'] = self._background_certified
+                values['background_jobs_waiting'] = len(self._certify_jobs)
+                values['tracks_certified'] = len(ages)
+                values['oldest_track_certificate_age_s'] = max(ages) if ages else float('nan')
         if self.managed:
             values['lifecycle_state'] = 'active' if self._accepting else 'inactive'
         else:
@@ -806,6 +890,8 @@ class EstimatorCore:
             self._lock.notify_all()
         if self._pool is not None:
             self._pool.shutdown()
+        if self._certifier is not None:
+            self._certifier.shutdown()
         if self._builder is not None:
             self._builder.shutdown(wait=False, cancel_futures=True)
         if self._worker is not None and self._worker.is_alive():

@@ -172,9 +172,11 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name='parent_watch', daemon=True).start()
 
 
-def _worker_main(connection, parent_pid: int, threads: int) -> None:
+def _worker_main(connection, parent_pid: int, threads: int, niceness: int = 0) -> None:
     _die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if niceness > 0:
+        os.nice(niceness)      # a background pool yields the cores to the estimates
     from .pipeline import EstimationPipeline
     limit_blas_threads(threads, environment=False)
     pipelines = collections.OrderedDict()                  # generation -> EstimationPipeline
@@ -247,7 +249,7 @@ class _Slot:
     def _start(self) -> None:
         context = multiprocessing.get_context('spawn')
         parent, child = context.Pipe()
-        process = context.Process(target=_worker_main, args=(child, os.getpid(), self.pool.threads),
+        process = context.Process(target=_worker_main, args=(child, os.getpid(), self.pool.threads, self.pool.nice),
                                   name=f'shape_estimator_solver_{self.index}', daemon=True)
         with _spawn_lock:
             saved = {name: os.environ.get(name) for name in BLAS_THREAD_VARIABLES}
@@ -438,10 +440,12 @@ class ProcessPool:
     ``prepare(pipeline)`` -> Future resolved once every worker has built it. Thread-safe.
     """
 
-    def __init__(self, processes: int, threads: int = 1):
+    def __init__(self, processes: int, threads: int = 1, nice: int = 0):
+        """``nice`` > 0: the workers lower their scheduling priority by that much (a background
+        pool that only takes the cores the others leave)."""
         if processes < 1:
             raise ValueError('processes must be >= 1')
-        self.processes, self.threads = int(processes), int(threads)
+        self.processes, self.threads, self.nice = int(processes), int(threads), max(0, int(nice))
         self.closed = False
         self.closed_event = threading.Event()
         self.failed = ''                              # why the pool gave up (a worker cannot start)

@@ -204,3 +204,50 @@ def test_a_stream_of_one_object_keeps_one_track_id(peer, toy_file, tracking):
             assert track_ids == [None] * 6
     finally:
         estimator.process.close()
+
+
+def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_file):
+    """background_certify_evaluations: certificates come on ~/certified beside the estimates,
+    each with the stamp of a frame that was sent and the track id its estimate had; each is
+    checked here: its bound is below its objective within the gap, its rotation within 2 deg of
+    the published estimate of that frame."""
+    from shape_estimator_msgs.msg import ShapeEstimateArray
+    from msg_adapters.keypoints import stamp_to_ns
+    from scipy.spatial.transform import Rotation
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=800.0, cx=300.0, cy=250.0, noise_px=0.0)
+    estimator = Estimator(peer, 'outputs_background', PolygonStamped, toy_parameters(
+        toy_file, input_type='polygon_stamped', fx=800.0, fy=800.0, cx=300.0, cy=250.0,
+        background_certify_evaluations=50, diagnostics_period_s=0.5), health=True)
+    try:
+        certified = peer.subscribe(ShapeEstimateArray, '/outputs_background/certified')
+        peer.wait_for_publishers('/outputs_background/certified')
+        scene = generate_scene(TOY, config, 44)
+        published = {}
+        for frame_number in range(6):
+            stamp = 2_000_000_000 + frame_number * 100_000_000
+            message = polygon_stamped_from_frame(Frame(stamp, 'cam', [Detection.create('toy', scene.keypoints,
+                                                                                        scene.weights, 0)]))
+            certificates, poses, _, _ = estimator.send(message)
+            values = status_values(certificates.status[0])
+            pose = poses.poses[0].orientation
+            published[stamp] = (values.get('track_id'), Rotation.from_quat([pose.x, pose.y, pose.z, pose.w]))
+            time.sleep(0.1)
+        messages = certified.wait_for(1, TIMEOUT_S)
+        assert messages
+        for array in messages:
+            stamp = stamp_to_ns(array.header.stamp)
+            assert stamp in published and array.header.frame_id == 'cam'
+            (entry,) = array.estimates
+            track_id, rotation = published[stamp]
+            assert track_id and entry.track_id == track_id
+            proof = entry.certificate
+            assert proof.certified, proof.reason
+            assert proof.lower_bound <= proof.objective * (1 + 1e-9) + 1e-12
+            assert proof.relative_gap <= proof.gap_tolerance
+            orientation = entry.pose.orientation
+            mine = Rotation.from_quat([orientation.x, orientation.y, orientation.z, orientation.w])
+            assert np.degrees((mine * rotation.inv()).magnitude()) < 2.0
+        assert wait_until(lambda: any(status_values(s).get('background_certified', '0') != '0'
+                                      for s in estimator.health_reports()), 10.0)
+    finally:
+        estimator.process.close()
