@@ -788,8 +788,9 @@ class EstimatorCore:
         try:
             result = future.result()
         except Exception as error:            # noqa: B902 - a failed certification only skips this job
-            self._logger.warning(f'background certificate of track {track_id} failed: {error}',
-                                 throttle_duration_sec=self._values['log_throttle_s'])
+            if not self._stop.is_set():       # (at shutdown the job is simply dropped)
+                self._logger.warning(f'background certificate of track {track_id} failed: {error}',
+                                     throttle_duration_sec=self._values['log_throttle_s'])
         else:
             results = [dataclasses.replace(r, track_id=track_id) for r in result.results]
             certified = any(r.certified for r in results)

@@ -243,6 +243,9 @@ class Collector:
             return list(self.messages)
 
 
+CLIENT_MATCH_S = 0.5
+
+
 class TestPeer:
     """The test's ROS participant, in a private context, spun by a background executor thread."""
 
@@ -257,6 +260,7 @@ class TestPeer:
         self.context = Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node(name, context=self.context)
+        self._clients = {}
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -286,16 +290,21 @@ class TestPeer:
             raise TimeoutError(f'no publisher on {topic} within {timeout_s} s')
 
     def call(self, service_type, name: str, request, timeout_s: float = 10.0):
-        client = self.node.create_client(service_type, name)
-        try:
+        """Call a service with one client per (type, name), kept: a client made for each call
+        raced DDS discovery (the server sees the request before it has matched the client's
+        response reader, and Fast DDS drops the response: 'failed to send response (timeout)')."""
+        client = self._clients.get((service_type, name))
+        if client is None:
+            client = self.node.create_client(service_type, name)
             if not client.wait_for_service(timeout_sec=timeout_s):
+                self.node.destroy_client(client)
                 raise TimeoutError(f'service {name} not available within {timeout_s} s')
-            future = client.call_async(request)
-            if not wait_until(future.done, timeout_s):
-                raise TimeoutError(f'service {name} did not answer within {timeout_s} s')
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+            time.sleep(CLIENT_MATCH_S)     # let the server match this client's response reader too
+            self._clients[(service_type, name)] = client
+        future = client.call_async(request)
+        if not wait_until(future.done, timeout_s):
+            raise TimeoutError(f'service {name} did not answer within {timeout_s} s')
+        return future.result()
 
     def set_parameters(self, node_name: str, atomically: bool = False, **values):
         """Set parameters of another node through its parameter service; returns the results."""

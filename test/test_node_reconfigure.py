@@ -52,6 +52,9 @@ def test_a_solver_rebuild_does_not_block_the_executor(peer, processes):
     try:
         certificates, *_ = estimator.send(car_message(1))
         assert status_values(certificates.status[0])['solver'] == 'altern'
+        # The peer's service clients are made (and matched) before anything is timed.
+        estimator.get('solver')
+        estimator.set(solver='altern')                         # the same value: nothing to rebuild
         # Meanwhile another client asks the node for a parameter every 50 ms.
         latencies, stop = [], threading.Event()
 
