@@ -244,6 +244,7 @@ class Collector:
 
 
 CLIENT_MATCH_S = 0.5
+MATCH_WAIT_S = 1.5
 
 
 class TestPeer:
@@ -374,8 +375,10 @@ class Estimator:
             peer.wait_for_subscribers(self.input, timeout_s=TIMEOUT_S)
             for topic in ('poses', 'coefficients', 'certificates', 'markers'):
                 peer.wait_for_publishers(f'/{name}/{topic}', timeout_s=TIMEOUT_S)
-            # Our subscriptions must be matched by the node's publishers too.
-            time.sleep(0.5)
+            # Our subscriptions must be matched by the node's publishers too, and our publisher by
+            # its subscription (neither is visible from here): 0.5 s lost a first answer about
+            # one full-suite run in two under CI's load.
+            time.sleep(MATCH_WAIT_S)
         except TimeoutError:
             self.process.close()
             raise AssertionError(f'node {name} did not come up; its log:\n{self.process.log()}')
