@@ -164,6 +164,16 @@ def parse_rates(text: str) -> list:
 
 
 # ---------------------------------------------------------------------------- synth
+def _model(model_file: str):
+    """The --model file (absolute or in the package share directories), or a one-line error."""
+    from ..models import load_model
+    from ..resources import resolve_share_path
+    try:
+        return load_model(resolve_share_path(model_file))
+    except OSError as error:   # ResourceError: not found in the share directories
+        raise InputError(f'--model: {error}') from None
+
+
 def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', input_type: str = 'point_cloud2',
                outlier_rates=DEFAULT_OUTLIER_RATES, frames_per_rate: int = 10, rate_hz: float = 2.0,
                detections_per_frame: int = 1, seed: int = 0, storage: str = 'mcap', overwrite: bool = False,
@@ -182,9 +192,7 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
 
     from ..detections import Detection, Frame
     from ..evaluation import TruthDetection, TruthFrame
-    from ..models import load_model
     from ..pipeline import DetectionResult, FrameResult
-    from ..resources import resolve_share_path
     from ..synth import SceneConfig, generate_scene
 
     if input_type not in SYNTH_INPUT_TYPES:
@@ -193,10 +201,7 @@ def synthesize(output, model_file: str = DEFAULT_MODEL, category: str = '', inpu
         raise InputError(f'--rate: must be > 0 frames per second, got {rate_hz}')
     if frames_per_rate < 1 or detections_per_frame < 1:
         raise InputError('--frames-per-rate and --detections must be >= 1')
-    try:
-        model = load_model(resolve_share_path(model_file))
-    except OSError as error:   # ResourceError: not found in the share directories
-        raise InputError(f'--model: {error}') from None
+    model = _model(model_file)
     category = category or model.name
     base_config = SceneConfig(**scene_options)
     configs = [replace(base_config, outlier_rate=float(rate)) for rate in outlier_rates]
@@ -285,17 +290,12 @@ def synthesize_stream(output, model_file: str = DEFAULT_MODEL, category: str = '
 
     from ..detections import Detection, Frame
     from ..evaluation import TruthDetection, TruthFrame
-    from ..models import load_model
     from ..pipeline import DetectionResult, FrameResult
-    from ..resources import resolve_share_path
     from ..synth import StreamConfig, generate_stream
 
     if input_type not in SYNTH_INPUT_TYPES:
         raise InputError(f'--input-type: expected one of {", ".join(SYNTH_INPUT_TYPES)}, got {input_type!r}')
-    try:
-        model = load_model(resolve_share_path(model_file))
-    except OSError as error:   # ResourceError: not found in the share directories
-        raise InputError(f'--model: {error}') from None
+    model = _model(model_file)
     category = category or model.name
     config = StreamConfig(**stream_options)
     if config.persistent_ids and input_type != 'point_cloud2':
