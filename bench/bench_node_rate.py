@@ -120,14 +120,14 @@ class NodeProcess:
     """The node under test: ``python -m shape_estimator.node --ros-args --params-file params.yaml
     --params-file <overrides>``; stopped with SIGINT, then SIGTERM, then SIGKILL."""
 
-    def __init__(self, env: dict, overrides: dict, directory: str):
+    def __init__(self, env: dict, overrides: dict, directory: str, name: str = NODE):
         self.directory = Path(directory)
         self.log_path = self.directory / 'node.log'
         overrides_path = self.directory / 'overrides.yaml'
         overrides_path.write_text(yaml.safe_dump({'/**': {'ros__parameters': overrides}}))
         self.args = [sys.executable, '-m', 'shape_estimator.node', '--ros-args',
                      '--params-file', str(PARAMS_FILE), '--params-file', str(overrides_path),
-                     '-r', f'__node:={NODE}', '-r', f'keypoints:=/{NODE}/keypoints']
+                     '-r', f'__node:={name}', '-r', f'keypoints:=/{name}/keypoints']
         self.env = env
         self.process = None
         self._log = None

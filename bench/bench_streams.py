@@ -34,14 +34,22 @@ mean keypoint distance, metres) of the single frames (median over all detections
 the fused shape of the car's track 1 s and 5 s after the car's first detection (median over
 the cars seen that long), and their ratio (target: at most 0.5).
 
-Not here yet (the lead's node-level part of the issue): background certification, playback
-at the real rate through the node, dropped frames, latency.
+With ``--node`` the same streams go through the running node instead (bench/streams_node.py:
+the node process with config/params.yaml, PointCloud2 input without persistent ids, intrinsics
+as parameters, background certification with ``--background-budget`` spectra), published at
+their real rate; one node per setting and outlier rate. Measured there besides: frames answered
+(~/estimates arrived) and dropped by the node's queue, estimate latency (arrival - send)
+p50/p99, and per car the share of its detections certified (its ~/estimates entry or a
+background certificate of that frame on ~/certified) and the longest time in its life without a
+certificate. Targets: every frame answered, p99 <= 100 ms, no car more than 1 s uncertified,
+>= 50 % of frames certified at 10 Hz.
 
     PYTHONPATH=. .venv/bin/python bench/bench_streams.py [--streams 3] [--duration 12]
         [--settings 1car_10hz,1car_30hz,3cars_10hz] [--rates 0,0.1,0.2,0.3,0.4] [--seed 16] [--quick]
+        [--node [--background-budget 150] [--set NAME=VALUE ...]]
 
-Writes bench/results/streams.json (--quick: 1 stream of 8 s per setting and rate,
-streams_quick.json).
+Writes bench/results/streams.json, with --node streams_node.json (--quick: 1 stream of 8 s per
+setting and rate, *_quick.json).
 """
 from __future__ import annotations
 
@@ -88,6 +96,9 @@ STREAM_OPTIONS = dict(camera='perspective', noise_px=1.0, missing_rate=0.0, outl
 CATASTROPHIC_DEG = 30.0
 FUSION_AGES_S = (1.0, 5.0)
 TARGETS = {'fused_over_single_max': 0.5, 'catastrophic_max_up_to_rate': 0.3, 'identity_switches_non_overlapping': 0}
+NODE_TARGETS = {'answered_fraction': 1.0, 'latency_p99_ms': 100.0, 'certified_gap_max_s': 1.0,
+                'certified_share_10hz': 0.5}
+DEFAULT_BACKGROUND_BUDGET = 150          # background_certify_evaluations of the node runs
 
 
 @dataclass(frozen=True)
@@ -107,6 +118,8 @@ class DetectionOutcome:
     solve_ms: float = float('nan')
     hinted: bool = False
     source: str = ''
+    certified: bool = False       # this frame's estimate, or a background certificate of it
+    certificate_gap: float = float('inf')
 
 
 class InProcess:
@@ -151,21 +164,27 @@ def stream_frame(frame, category: str, stamp_ns: int) -> Frame:
 
 
 def run_stream(stream, process, category: str = 'car') -> tuple[list, list]:
-    """Every frame of ``stream`` through ``process`` (Frame -> [DetectionOutcome]) in order;
-    returns (per-detection records joined with the truth, per-frame records)."""
-    shapes = stream.basis
-    first_seen = {}
-    records, frames = [], []
+    """Every frame of ``stream`` through ``process`` (Frame -> [DetectionOutcome]) in order, in
+    this process; returns (per-detection records joined with the truth, per-frame records)."""
+    outcomes, frames = {}, []
     for frame in stream.frames:
-        stamp_ns = int(round(frame.time_s * 1e9))
-        message = stream_frame(frame, category, stamp_ns)
         start = time.perf_counter()
-        outcomes = process(message)
+        outcomes[frame.index] = process(stream_frame(frame, category, int(round(frame.time_s * 1e9))))
         frame_ms = (time.perf_counter() - start) * 1e3
-        solves_ms = sum(o.solve_ms for o in outcomes if np.isfinite(o.solve_ms))
+        solves_ms = sum(o.solve_ms for o in outcomes[frame.index] if np.isfinite(o.solve_ms))
         frames.append({'frame': frame.index, 'time_s': frame.time_s, 'detections': len(frame.detections),
                        'process_ms': frame_ms, 'other_ms': frame_ms - solves_ms})
-        by_index = {outcome.index: outcome for outcome in outcomes}
+    return join_truth(stream, outcomes), frames
+
+
+def join_truth(stream, outcomes: dict) -> list:
+    """Per-detection records: each truth detection of the stream joined with its outcome
+    (``outcomes``: frame index -> [DetectionOutcome], matched by detection index)."""
+    shapes = stream.basis
+    first_seen = {}
+    records = []
+    for frame in stream.frames:
+        by_index = {outcome.index: outcome for outcome in outcomes.get(frame.index, ())}
         for item in frame.detections:
             outcome = by_index.get(item.detection_id)
             truth = item.truth
@@ -177,11 +196,11 @@ def run_stream(stream, process, category: str = 'car') -> tuple[list, list]:
                       'true_inliers': int(np.count_nonzero(truth.inliers)),
                       'track_id': None, 'error': 'no outcome', 'rotation_error_deg': float('inf'),
                       'shape_error_m': float('nan'), 'fused_shape_error_m': float('nan'), 'solve_ms': float('nan'),
-                      'suspect': '', 'status': '', 'hinted': False, 'source': ''}
+                      'suspect': '', 'status': '', 'hinted': False, 'source': '', 'certified': False}
             if outcome is not None:
                 record.update(track_id=outcome.track_id, error=outcome.error, solve_ms=outcome.solve_ms,
                               suspect=outcome.suspect, status=outcome.status, hinted=outcome.hinted,
-                              source=outcome.source)
+                              source=outcome.source, certified=outcome.certified)
                 if outcome.rotation is not None:
                     record['rotation_error_deg'] = rotation_angle_deg(outcome.rotation, truth.rotation)
                     record['shape_error_m'] = shape_error(outcome.coefficients, truth.metric_coefficients, shapes)
@@ -189,7 +208,7 @@ def run_stream(stream, process, category: str = 'car') -> tuple[list, list]:
                     record['fused_shape_error_m'] = shape_error(outcome.fused_coefficients, truth.metric_coefficients,
                                                                 shapes)
             records.append(record)
-    return records, frames
+    return records
 
 
 def overlapping_cars(stream) -> set:
@@ -230,6 +249,26 @@ def fused_at(records, age_s: float, period_s: float) -> list:
     return result
 
 
+def certification_per_car(records) -> list:
+    """Per car of one stream: its detections, how many of them are certified, and the longest
+    time in its life (first to last detection) without a certificate: the largest of the gaps
+    between consecutive certified frames, from the first detection to the first certificate,
+    and from the last certificate to the last detection."""
+    cars = {}
+    for record in records:
+        cars.setdefault(record['truth_id'], []).append(record)
+    result = []
+    for car, own in cars.items():
+        times = sorted(r['time_s'] for r in own)
+        certified = sorted(r['time_s'] for r in own if r['certified'])
+        marks = [times[0], *certified, times[-1]]
+        result.append({'car': car, 'detections': len(own), 'certified': len(certified),
+                       'share': len(certified) / len(own), 'life_s': times[-1] - times[0],
+                       'max_gap_s': float(np.max(np.diff(marks))) if len(marks) > 1 else 0.0,
+                       'first_certificate_s': (certified[0] - times[0]) if certified else float('inf')})
+    return result
+
+
 def summarize(streams: list) -> dict:
     """Aggregate of several streams' records (each: records, frames, overlapping, rate_hz, duration_s)."""
     records = [r for s in streams for r in s['records']]
@@ -243,7 +282,9 @@ def summarize(streams: list) -> dict:
             messages[r['error'][:100]] = messages.get(r['error'][:100], 0) + 1
     switches = {'all': 0, 'non_overlapping': 0, 'merges': 0, 'cars': 0, 'cars_non_overlapping': 0}
     fused = {age: [] for age in FUSION_AGES_S}
+    per_car = []
     for s in streams:
+        per_car += certification_per_car(s['records'])
         triples = [(r['frame'], r['truth_id'], r['track_id']) for r in s['records']]
         result = identity_switches(triples)
         quiet = [(f, t, k) for f, t, k in triples if t not in s['overlapping']]
@@ -292,6 +333,16 @@ def summarize(streams: list) -> dict:
         'hinted_share': float(np.mean([r['hinted'] for r in records])) if records else float('nan'),
         'identity': switches,
         'shape': shape,
+        'certification': {
+            'certified_share': (float(np.mean([r['certified'] for r in records])) if records else float('nan')),
+            'cars': len(per_car),
+            'cars_certified': sum(1 for c in per_car if c['certified']),
+            'median_car_share': percentile([c['share'] for c in per_car], 50),
+            'min_car_share': percentile([c['share'] for c in per_car], 0),
+            'max_gap_s': percentile([c['max_gap_s'] for c in per_car], 100),
+            'median_max_gap_s': percentile([c['max_gap_s'] for c in per_car], 50),
+            'cars_with_gap_over_1s': sum(1 for c in per_car if c['max_gap_s'] > 1.0 + 1e-9),
+            'per_car': per_car},
     }
 
 
@@ -324,6 +375,115 @@ def run_setting(setting, rates, streams: int, duration_s: float, seed: int, mode
         print(f'    {setting}{"" if hint else " (no hint)"} at {rate:g}: {summary["detections"]} detections, '
               f'solve {summary["solve_ms"]["median"]:.1f} ms median', flush=True)
     return by_rate
+
+
+def run_setting_node(setting, rates, streams: int, duration_s: float, seed: int, model, peer, env, overrides,
+                     categories, category) -> dict:
+    """As run_setting, through the node process (one per outlier rate) at the streams' real rate."""
+    from bench.streams_node import NodeSession, outcomes_of
+    by_rate = {}
+    for rate in rates:
+        runs = []
+        with NodeSession(peer, env, overrides, categories) as session:
+            session.play(draw_stream(model, setting, 0.2, 10_000, seed, 1.0), category)   # warm-up, not measured
+            before = peer.latest_health()
+            for index in range(streams):
+                stream = draw_stream(model, setting, rate, index, seed, duration_s)
+                played = session.play(stream, category)
+                outcomes, frames = {}, []
+                for frame_index, answer in played['frames'].items():
+                    frame = stream.frames[frame_index]
+                    answered = answer['message'] is not None
+                    latency_ms = (answer['arrival'] - answer['sent']) * 1e3 if answered else float('nan')
+                    outcomes[frame_index] = (outcomes_of(answer['message'], played['certified'], answer['stamp_ns'],
+                                                         DetectionOutcome) if answered else [])
+                    frames.append({'frame': frame_index, 'time_s': frame.time_s, 'detections': len(frame.detections),
+                                   'answered': answered, 'latency_ms': latency_ms, 'process_ms': latency_ms,
+                                   'other_ms': float('nan')})
+                runs.append({'records': join_truth(stream, outcomes), 'frames': frames,
+                             'overlapping': overlapping_cars(stream), 'rate_hz': stream.config.rate_hz,
+                             'duration_s': len(stream.frames) / stream.config.rate_hz,
+                             'trajectory': stream.config.trajectory, 'seed': stream.seed, 'cars': len(stream.cars),
+                             'sent_late': played['sent_late'],
+                             'certificates_received': len(played['certified'])})
+            after = peer.latest_health()
+        summary = summarize(runs)
+        frames = [f for r in runs for f in r['frames']]
+        counted = {key: (after or {}).get(key, float('nan')) - (before or {}).get(key, float('nan'))
+                   for key in ('frames_received', 'frames_processed', 'frames_dropped', 'background_certified')}
+        summary['node'] = {
+            'frames_sent': len(frames), 'frames_answered': sum(f['answered'] for f in frames),
+            'answered_fraction': float(np.mean([f['answered'] for f in frames])) if frames else float('nan'),
+            'frames_sent_late': sum(r['sent_late'] for r in runs),
+            'latency_ms': {'p50': percentile([f['latency_ms'] for f in frames], 50),
+                           'p90': percentile([f['latency_ms'] for f in frames], 90),
+                           'p99': percentile([f['latency_ms'] for f in frames], 99),
+                           'max': percentile([f['latency_ms'] for f in frames], 100)},
+            'certificates_received': sum(r['certificates_received'] for r in runs),
+            'health_delta': counted, 'health_final': after,
+            'exit_code': session.exit_code, 'tracebacks': session.tracebacks, 'log_tail': session.log_tail}
+        summary['streams'] = [{'trajectory': r['trajectory'], 'seed': r['seed'], 'cars': r['cars'],
+                               **{k: v for k, v in summarize([r]).items()
+                                  if k in ('catastrophic', 'identity', 'shape', 'certification')}}
+                              for r in runs]
+        by_rate[rate] = summary
+        node = summary['node']
+        print(f'    {setting} at {rate:g}: answered {node["frames_answered"]}/{node["frames_sent"]}, latency p99 '
+              f'{_f(node["latency_ms"]["p99"], 0)} ms, certified {100 * summary["certification"]["certified_share"]:.0f} %'
+              f', largest gap {_f(summary["certification"]["max_gap_s"], 2)} s', flush=True)
+    return by_rate
+
+
+def format_node_results(results: dict) -> str:
+    header = ['setting', 'out', 'frames', 'answered', 'q-drop', 'lat ms 50/99', 'certified', 'car min/med',
+              'gap s med/max', 'gap>1s', 'rot>30 (flag)', 'IDSW quiet/all', 'single m', 'fused 1s/5s', 'per car 1s/5s']
+    rows = []
+    for name, by_rate in results.items():
+        for rate, s in by_rate.items():
+            node, cert, shape = s['node'], s['certification'], s['shape']
+            rows.append([name, f'{rate:g}', str(node['frames_sent']), f'{100 * node["answered_fraction"]:.1f} %',
+                         _f(node['health_delta']['frames_dropped'], 0),
+                         f'{_f(node["latency_ms"]["p50"], 0)}/{_f(node["latency_ms"]["p99"], 0)}',
+                         f'{100 * cert["certified_share"]:.0f} %',
+                         f'{_f(100 * cert["min_car_share"], 0)}/{_f(100 * cert["median_car_share"], 0)} %',
+                         f'{_f(cert["median_max_gap_s"], 2)}/{_f(cert["max_gap_s"], 2)}',
+                         f'{cert["cars_with_gap_over_1s"]}/{cert["cars"]}',
+                         f'{s["catastrophic"]} ({s["catastrophic_flagged"]})',
+                         f'{s["identity"]["non_overlapping"]}/{s["identity"]["all"]}',
+                         _f(shape['single_median_m']),
+                         f'{_f(shape["fused_1s_over_single"], 2)}/{_f(shape["fused_5s_over_single"], 2)}',
+                         f'{_f(shape["fused_1s_over_own_single_per_car"], 2)}/'
+                         f'{_f(shape["fused_5s_over_own_single_per_car"], 2)}'])
+    return format_table(header, rows)
+
+
+def check_node_targets(results: dict) -> list:
+    lines = []
+    for name, by_rate in results.items():
+        for rate, s in by_rate.items():
+            node, cert = s['node'], s['certification']
+            problems = []
+            if node['answered_fraction'] < 1.0:
+                problems.append(f'{node["frames_sent"] - node["frames_answered"]} frames not answered')
+            if not node['latency_ms']['p99'] <= NODE_TARGETS['latency_p99_ms']:
+                problems.append(f'latency p99 {_f(node["latency_ms"]["p99"], 0)} ms > '
+                                f'{NODE_TARGETS["latency_p99_ms"]:g}')
+            if cert['cars_with_gap_over_1s']:
+                problems.append(f'{cert["cars_with_gap_over_1s"]} of {cert["cars"]} cars with more than 1 s '
+                                f'uncertified (largest {_f(cert["max_gap_s"], 2)} s)')
+            if SETTINGS[name]['rate_hz'] <= 10.0 and not cert['certified_share'] >= NODE_TARGETS['certified_share_10hz']:
+                problems.append(f'{100 * cert["certified_share"]:.0f} % of frames certified < '
+                                f'{100 * NODE_TARGETS["certified_share_10hz"]:.0f} %')
+            if rate <= TARGETS['catastrophic_max_up_to_rate'] + 1e-9 and s['catastrophic']:
+                problems.append(f'{s["catastrophic"]} rotation errors > {CATASTROPHIC_DEG:g} deg')
+            if s['identity']['non_overlapping'] > TARGETS['identity_switches_non_overlapping']:
+                problems.append(f'{s["identity"]["non_overlapping"]} identity switches of non-overlapping cars')
+            for age in FUSION_AGES_S:
+                ratio = s['shape'][f'fused_{age:g}s_over_own_single_per_car']
+                if s['shape'][f'cars_{age:g}s'] and not ratio <= TARGETS['fused_over_single_max']:
+                    problems.append(f'fused/single after {age:g} s {_f(ratio, 2)}')
+            lines.append(f'  {name} at {rate:g}: ' + ('OK' if not problems else 'WARN ' + '; '.join(problems)))
+    return lines
 
 
 def _f(value, digits=3):
@@ -389,7 +549,14 @@ def main(argv=None) -> int:
     parser.add_argument('--quick', action='store_true',
                         help=f'{QUICK_STREAMS} stream of {QUICK_DURATION_S:g} s per setting and rate, '
                              'streams_quick.json')
-    parser.add_argument('--json', default=None, help='output path (default bench/results/streams[_quick].json)')
+    parser.add_argument('--json', default=None,
+                        help='output path (default bench/results/streams[_node][_quick].json)')
+    parser.add_argument('--node', action='store_true',
+                        help='through the node process at the real rate, background certification on')
+    parser.add_argument('--background-budget', type=int, default=DEFAULT_BACKGROUND_BUDGET,
+                        help=f'--node: background_certify_evaluations (default {DEFAULT_BACKGROUND_BUDGET})')
+    parser.add_argument('--set', dest='overrides', action='append', default=[], metavar='NAME=VALUE',
+                        help='--node: override a node parameter (YAML value)')
     args = parser.parse_args(argv)
     streams = args.streams if args.streams is not None else QUICK_STREAMS if args.quick else DEFAULT_STREAMS
     duration = args.duration if args.duration is not None else QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S
@@ -400,7 +567,10 @@ def main(argv=None) -> int:
     rates = parse_list(args.rates, float, 'rates')
     if any(not 0 <= r < 1 for r in rates) or streams < 1 or not duration > 0:
         raise SystemExit('--rates must be in [0, 1), --streams >= 1, --duration > 0')
-    path = Path(args.json) if args.json else RESULTS_DIR / ('streams_quick.json' if args.quick else 'streams.json')
+    stem = 'streams_node' if args.node else 'streams'
+    path = Path(args.json) if args.json else RESULTS_DIR / f'{stem}{"_quick" if args.quick else ""}.json'
+    if args.node:
+        return main_node(args, settings, rates, streams, duration, path)
 
     load_before = os.getloadavg()
     started = time.perf_counter()
@@ -469,6 +639,69 @@ def main(argv=None) -> int:
                                          'track id); non-overlapping: cars whose visible keypoints\' true image '
                                          'boxes never intersect another car\'s'},
         'targets': TARGETS,
+        'results': {name: {f'{rate:g}': summary for rate, summary in by_rate.items()}
+                    for name, by_rate in results.items()},
+    }
+    written = write_results(path, report)
+    print(f'\nwrote {written} ({time.perf_counter() - started:.0f} s)')
+    return 0
+
+
+def main_node(args, settings, rates, streams: int, duration: float, path: Path) -> int:
+    import yaml
+
+    from bench.bench_node_rate import ros_environment
+    from bench.streams_node import StreamPeer
+    env = ros_environment()                      # loopback-only DDS, before rclpy.init()
+    load_before = os.getloadavg()
+    started = time.perf_counter()
+    values, ignored = shipped_node_parameters()
+    models = shipped_models(values)
+    category = values['default_category']
+    model = models[category]
+    intrinsics = StreamConfig(**STREAM_OPTIONS).intrinsics
+    overrides = dict(model_files=[str(REPO_ROOT / f) for f in values['model_files']], input_type='point_cloud2',
+                     fx=intrinsics.fx, fy=intrinsics.fy, cx=intrinsics.cx, cy=intrinsics.cy,
+                     background_certify_evaluations=args.background_budget)
+    for setting in args.overrides:
+        name, separator, value = setting.partition('=')
+        if not separator or not name:
+            raise SystemExit(f'--set wants NAME=VALUE, got {setting!r}')
+        overrides[name] = yaml.safe_load(value)
+    print(f'node: config/params.yaml + {overrides}; {streams} streams of {duration:g} s per setting and rate, '
+          f'seed {args.seed}; ROS_DOMAIN_ID={os.environ["ROS_DOMAIN_ID"]}', flush=True)
+    peer = StreamPeer()
+    results = {}
+    try:
+        for setting in settings:
+            results[setting] = run_setting_node(setting, rates, streams, duration, args.seed, model, peer, env,
+                                                overrides, values['categories'], category)
+    finally:
+        peer.close()
+    load_after = os.getloadavg()
+    print()
+    print(format_node_results(results))
+    print('out: outlier rate; frames: sent at the stream\'s rate; answered: frames whose ~/estimates arrived;\n'
+          'q-drop: frames the node\'s queue dropped (health report); lat: ~/estimates arrival - send, ms;\n'
+          'certified: detections whose estimate or background certificate (~/certified) is certified; car: per\n'
+          'car, share of its detections certified (min/median); gap: per car, the longest time without a\n'
+          'certificate in its life (median/max over cars), s; gap>1s: cars with more than 1 s uncertified;\n'
+          'rot>30, IDSW, single, fused: as in the in-process table; per car: fused / that car\'s own\n'
+          'single-frame median up to then.')
+    print('\nTargets:')
+    print('\n'.join(check_node_targets(results)))
+    report = {
+        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
+        'source': source_state(),
+        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
+        'load_average': {'before': list(load_before), 'after': list(load_after)},
+        'wall_s': time.perf_counter() - started, 'quick': args.quick, 'streams_per_rate': streams,
+        'duration_s': duration, 'seed': args.seed, 'rates': rates, 'mode': 'node',
+        'node': {'command': 'python -m shape_estimator.node --params-file config/params.yaml + overrides',
+                 'overrides': overrides, 'ignored_parameters': ignored},
+        'setting_codes': SETTING_CODES, 'settings': SETTINGS, 'stream_options': STREAM_OPTIONS,
+        'one_car_patterns': ONE_CAR_PATTERNS,
+        'targets': {**TARGETS, **NODE_TARGETS},
         'results': {name: {f'{rate:g}': summary for rate, summary in by_rate.items()}
                     for name, by_rate in results.items()},
     }
