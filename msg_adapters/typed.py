@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -176,18 +177,28 @@ def estimate_entry(result, coefficient_output: str = 'normalized', message_types
     return entry
 
 
-def estimates_message(frame, stamp_ns: int, coefficient_output: str = 'normalized'):
+def estimates_message(frame, stamp_ns: int, coefficient_output: str = 'normalized',
+                      track_certified_ns: Mapping[str, int] | None = None):
     """The ShapeEstimateArray of a shape_estimator.pipeline.FrameResult. ``stamp_ns``: the
-    stamp for a frame without one (a header-less input), as for the node's other outputs."""
+    stamp for a frame without one (a header-less input), as for the node's other outputs.
+    ``track_certified_ns``: track id -> stamp (ns) of the track's newest certified frame, for
+    ``track_certified_stamp``; an entry certified itself gives its own stamp."""
     from shape_estimator_msgs.msg import ShapeCertificate, ShapeEstimate, ShapeEstimateArray
     from std_msgs.msg import Header
 
     from .keypoints import ns_to_stamp
-    stamp = frame.stamp_ns if frame.stamp_ns is not None else stamp_ns
+    stamp = int(frame.stamp_ns if frame.stamp_ns is not None else stamp_ns)
     types = (ShapeEstimate, ShapeCertificate)
-    return ShapeEstimateArray(header=Header(stamp=ns_to_stamp(int(stamp)), frame_id=str(frame.frame_id)),
-                              estimates=[estimate_entry(r, coefficient_output, types) for r in frame.results],
-                              process_time=_float(frame.process_ms) / 1e3)
+    track_certified_ns = track_certified_ns or {}
+    entries = []
+    for result in frame.results:
+        entry = estimate_entry(result, coefficient_output, types)
+        certified_ns = stamp if result.certified else track_certified_ns.get(str(result.track_id))
+        if result.track_id and certified_ns is not None:
+            entry.track_certified_stamp = ns_to_stamp(int(certified_ns))
+        entries.append(entry)
+    return ShapeEstimateArray(header=Header(stamp=ns_to_stamp(stamp), frame_id=str(frame.frame_id)),
+                              estimates=entries, process_time=_float(frame.process_ms) / 1e3)
 
 
 # ---------------------------------------------------------------------------- message -> estimates
@@ -201,21 +212,25 @@ def estimated_detection(entry):
     from scipy.spatial.transform import Rotation
 
     from shape_estimator.evaluation import EstimatedDetection
-    index, solve_ms = int(entry.index), float(entry.solve_time) * 1e3
+    index, solve_ms, track_id = int(entry.index), float(entry.solve_time) * 1e3, str(entry.track_id)
     if int(entry.level) >= ERROR:
-        return EstimatedDetection(index=index, failed=True, message=str(entry.message), solve_ms=solve_ms)
+        return EstimatedDetection(index=index, failed=True, message=str(entry.message), solve_ms=solve_ms,
+                                  track_id=track_id)
     orientation, position = entry.pose.orientation, entry.pose.position
     quaternion = np.array([orientation.x, orientation.y, orientation.z, orientation.w], dtype=float)
     if not (np.all(np.isfinite(quaternion)) and np.linalg.norm(quaternion) > 0):
-        return EstimatedDetection(index=index, failed=True, message='no pose', solve_ms=solve_ms)
+        return EstimatedDetection(index=index, failed=True, message='no pose', solve_ms=solve_ms,
+                                  track_id=track_id)
     inliers = np.asarray(entry.inliers, dtype=bool)
+    fused = np.asarray(entry.fused_coefficients, dtype=float)
     return EstimatedDetection(
         index=index, failed=False, certified=bool(entry.certificate.certified), message=str(entry.message),
         rotation=Rotation.from_quat(quaternion).as_matrix(),
         position=np.array([position.x, position.y, position.z], dtype=float), metric=bool(entry.metric),
         coefficients=np.asarray(entry.coefficients, dtype=float),
         relative_gap=float(entry.certificate.relative_gap), solve_ms=solve_ms,
-        inliers=inliers if inliers.size else None, inlier_count=int(entry.inlier_keypoints))
+        inliers=inliers if inliers.size else None, inlier_count=int(entry.inlier_keypoints), track_id=track_id,
+        fused_coefficients=fused if fused.size else None)
 
 
 def estimated_frame_from_message(message, latency_ms: float = float('nan')):

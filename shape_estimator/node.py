@@ -70,6 +70,7 @@ RELIABLE_INPUT_DEPTH = 100
 STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, never for a solve
 WORKER_THREAD = 'shape_estimator_worker'
 BACKGROUND_NICENESS = 10   # the background certificate process runs on the cores the solves leave
+TRACK_CERTIFIED_KEPT = 1024  # tracks whose newest certified stamp is remembered
 # Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
 # delivers the answer of the shutdown transition (and its transition event).
 FINALIZED_LINGER_S = 0.25
@@ -277,6 +278,7 @@ class EstimatorCore:
         self._certify_spec = (None, None)                         # (active spec, its certifying spec)
         self._last_certified = {}                                 # track id -> (time.monotonic(), certified)
         self._background_certified = 0
+        self._track_certified_ns = {}                             # track id -> newest certified frame stamp
         try:
             self._start()
         except BaseException:
@@ -802,7 +804,21 @@ class EstimatorCore:
             with self._certify_lock:
                 self._last_certified[track_id] = (time.monotonic(), certified)
                 self._background_certified += int(certified)
+            if certified:
+                self._note_track_certified(pending.stamp_ns, [track_id])
         self._dispatch_certificate()
+
+    def _note_track_certified(self, stamp_ns: int, track_ids) -> None:
+        """Remember the newest certified frame of these tracks (track_certified_stamp of
+        ~/estimates); the tracks seen longest ago are forgotten first."""
+        with self._certify_lock:
+            for track_id in track_ids:
+                if not track_id:
+                    continue
+                previous = self._track_certified_ns.pop(track_id, None)
+                self._track_certified_ns[track_id] = max(stamp_ns, previous or stamp_ns)
+            while len(self._track_certified_ns) > TRACK_CERTIFIED_KEPT:
+                del self._track_certified_ns[next(iter(self._track_certified_ns))]
 
     def _publish_messages(self, result, pending: PendingFrame, spec: PipelineSpec, values):
         stamp_ns = pending.stamp_ns
@@ -810,8 +826,13 @@ class EstimatorCore:
         self._publish(self._poses, estimate_messages.poses_message(result, stamp_ns))
         self._publish(self._coefficients, estimate_messages.coefficients_message(result, num_coefficients))
         self._publish(self._certificates, estimate_messages.certificates_message(result, stamp_ns, self._name_prefix))
+        frame_stamp_ns = result.stamp_ns if result.stamp_ns is not None else stamp_ns
+        self._note_track_certified(frame_stamp_ns, [r.track_id for r in result.results if r.certified])
+        with self._certify_lock:
+            track_certified_ns = dict(self._track_certified_ns)
         self._publish(self._estimates, typed_messages.estimates_message(result, stamp_ns,
-                                                                        spec.config.coefficient_output))
+                                                                        spec.config.coefficient_output,
+                                                                        track_certified_ns))
         if values['publish_markers']:
             edges = {category: model.edges for category, model in spec.models.items()}
             self._publish(self._markers, estimate_messages.markers_message(result, stamp_ns, edges,

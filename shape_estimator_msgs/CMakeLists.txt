@@ -3,6 +3,7 @@ project(shape_estimator_msgs)
 
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
 
@@ -10,7 +11,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ShapeCertificate.msg"
   "msg/ShapeEstimate.msg"
   "msg/ShapeEstimateArray.msg"
-  DEPENDENCIES std_msgs geometry_msgs
+  DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 
 # Building against the ROS 2 wheels from PyPI (what `make setup` does): their exported

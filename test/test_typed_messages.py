@@ -171,6 +171,25 @@ def test_track_id_and_fused_shape_travel_with_the_estimate(frames):
             assert list(entry.fused_coefficients) == ([] if not result.ok else [0.5] * len(result.coefficients))
 
 
+def test_track_certified_stamp_is_the_newest_certified_frame_of_the_track(frames):
+    from dataclasses import replace
+    pipeline, frame = frames[0]
+    ok = frame.results[0]
+    def certified(value: bool, **changes):
+        return replace(ok, estimate=replace(ok.estimate, certificate=replace(ok.estimate.certificate,
+                                                                             certified=value)), **changes)
+    results = [certified(False, track_id='7'), certified(False, index=1, track_id='8'),
+               certified(False, index=2, track_id=''), certified(True, index=3, track_id='9')]
+    assert [r.certified for r in results] == [False, False, False, True]
+    message = through_cdr(typed.estimates_message(replace(frame, stamp_ns=5_250_000_000, results=results), stamp_ns=0,
+                                                  coefficient_output=pipeline.config.coefficient_output,
+                                                  track_certified_ns={'7': 4_100_000_007, '': 3_000_000_000}))
+    stamps = [(e.track_certified_stamp.sec, e.track_certified_stamp.nanosec) for e in message.estimates]
+    assert stamps[0] == (4, 100_000_007)            # the track's newest certified frame
+    assert stamps[1] == (0, 0) and stamps[2] == (0, 0)   # a track with none yet; no track
+    assert stamps[3] == (5, 250_000_000)            # certified itself: its own stamp
+
+
 def test_back_to_the_estimates_the_evaluation_takes_from_a_result(frames):
     """message -> EstimatedFrame equals evaluation.estimated_frame(result), from the rclpy
     message and from rosbags' reading of the same CDR."""

@@ -118,3 +118,10 @@ float64[] fused_coefficients
 
 # Wall time spent estimating this detection, seconds.
 float64 solve_time
+
+# ---------------------------------------------------------------- the track's certificate
+# The stamp of the newest frame of this detection's track whose estimate was certified (this
+# message's own, or one on ~/certified), as the node knew it when publishing this message;
+# zero when the track has no certified frame yet, or there is no track. header.stamp minus it
+# is the age of the track's certificate.
+builtin_interfaces/Time track_certified_stamp
