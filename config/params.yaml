@@ -68,5 +68,6 @@
     diagnostics_period_s: 1.0   # health report on /diagnostics. Read-only.
     log_throttle_s: 5.0
 
-    # Test aid only: sleep this long before each frame to emulate a slow solver.
+    # Test aids only: sleep this long before each frame / background certificate (a slow solver / certifier).
     debug_solve_delay_s: 0.0
+    debug_certify_delay_s: 0.0

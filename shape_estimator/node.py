@@ -167,6 +167,8 @@ PARAMETERS = {
     'log_throttle_s': _floating('Least time between two log lines about bad input.', 0.0, 3600.0, 5.0),
     'debug_solve_delay_s': _floating('Test aid: sleep this long before each frame to emulate a slow solver.',
                                      0.0, 60.0, 0.0),
+    'debug_certify_delay_s': _floating('Test aid: sleep this long before each background certificate to emulate '
+                                       'a slow certifier.', 0.0, 60.0, 0.0),
 }
 # Parameters that shape the pipeline (a change rebuilds it, re-using what it can).
 PIPELINE_PARAMETERS = ('solver', 'noise_bound', 'alpha', 'gap_tolerance', 'certify_time_limit_s', 'sdp_fallback',
@@ -779,7 +781,7 @@ class EstimatorCore:
             self._certify_running = (track_id, pending)
         frame = dataclasses.replace(pending.frame, detections=[detection])
         try:
-            future = self._certifier.submit(certifying, frame)
+            future = self._certifier.submit(certifying, frame, float(self._values['debug_certify_delay_s']))
         except RuntimeError:                  # stopped
             return
         future.add_done_callback(self._on_certificate)

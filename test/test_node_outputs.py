@@ -251,3 +251,38 @@ def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_f
                                       for s in estimator.health_reports()), 10.0)
     finally:
         estimator.process.close()
+
+
+def test_a_slow_background_certifier_never_holds_up_the_estimates(peer, toy_file):
+    """The certifier takes 3 s a job (debug_certify_delay_s): every frame is still answered at
+    once, at most one job per track waits, and the certificate comes after its frame's estimate."""
+    from shape_estimator_msgs.msg import ShapeEstimateArray
+    from msg_adapters.keypoints import stamp_to_ns
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=800.0, cx=300.0, cy=250.0, noise_px=0.0)
+    estimator = Estimator(peer, 'outputs_slow_certifier', PolygonStamped, toy_parameters(
+        toy_file, input_type='polygon_stamped', fx=800.0, fy=800.0, cx=300.0, cy=250.0,
+        background_certify_evaluations=50, debug_certify_delay_s=3.0, diagnostics_period_s=0.2), health=True)
+    try:
+        certified = peer.subscribe(ShapeEstimateArray, '/outputs_slow_certifier/certified')
+        peer.wait_for_publishers('/outputs_slow_certifier/certified')
+        scene = generate_scene(TOY, config, 45)
+        answers, sent = [], {}
+        for frame_number in range(10):
+            stamp = 3_000_000_000 + frame_number * 100_000_000
+            message = polygon_stamped_from_frame(Frame(stamp, 'cam', [Detection.create('toy', scene.keypoints,
+                                                                                        scene.weights, 0)]))
+            sent[stamp] = time.monotonic()
+            estimator.send(message)
+            answers.append(time.monotonic() - sent[stamp])
+            time.sleep(0.1)
+        first_sent = min(sent.values())
+        # Every estimate came within a fraction of the certifier's 3 s, the first certificate after it.
+        assert max(answers) < 1.5, answers
+        assert len(certified) == 0 or certified.arrivals[0] - first_sent >= 3.0
+        messages = certified.wait_for(1, TIMEOUT_S)
+        assert stamp_to_ns(messages[0].header.stamp) in sent
+        assert certified.arrivals[0] - sent[stamp_to_ns(messages[0].header.stamp)] >= 3.0
+        waiting = [int(status_values(s).get('background_jobs_waiting', '0')) for s in estimator.health_reports()]
+        assert waiting and max(waiting) <= 1          # one track: the newest frame replaces the older job
+    finally:
+        estimator.process.close()
