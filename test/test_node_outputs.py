@@ -208,32 +208,48 @@ def test_a_stream_of_one_object_keeps_one_track_id(peer, toy_file, tracking):
 
 def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_file):
     """background_certify_evaluations: certificates come on ~/certified beside the estimates,
-    each with the stamp of a frame that was sent and the track id its estimate had; each is
-    checked here: its bound is below its objective within the gap, its rotation within 2 deg of
-    the published estimate of that frame."""
+    each with the stamp of a frame that was sent and the track id its estimate had. Each is
+    checked against an independent computation: Shape* (its SCS path) solving the problem the
+    certificate is of (the frame's inlier keypoints corrected to weak perspective at the pose
+    and shape the entry gives) has an optimum no lower bound may exceed and, when certified, the
+    entry's objective is that optimum; its rotation is within 2 deg of the published estimate of
+    that frame. Later estimates of the track carry the newest certified frame's stamp."""
     from shape_estimator_msgs.msg import ShapeEstimateArray
     from msg_adapters.keypoints import stamp_to_ns
     from scipy.spatial.transform import Rotation
-    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=800.0, cx=300.0, cy=250.0, noise_px=0.0)
+    from shape_estimator.perspective import ImageModel, metric_shape, weak_perspective_keypoints
+    from shape_estimator.problem import ShapeProblem
+    from shape_estimator.shape_star import ShapeStar
+    config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=800.0, cx=300.0, cy=250.0, noise_px=0.5)
     estimator = Estimator(peer, 'outputs_background', PolygonStamped, toy_parameters(
         toy_file, input_type='polygon_stamped', fx=800.0, fy=800.0, cx=300.0, cy=250.0,
         background_certify_evaluations=50, diagnostics_period_s=0.5), health=True)
     try:
         certified = peer.subscribe(ShapeEstimateArray, '/outputs_background/certified')
+        estimates = peer.subscribe(ShapeEstimateArray, '/outputs_background/estimates')
         peer.wait_for_publishers('/outputs_background/certified')
         scene = generate_scene(TOY, config, 44)
-        published = {}
-        for frame_number in range(6):
+        rng = np.random.default_rng(44)
+        published, keypoints_sent = {}, {}
+
+        def send(frame_number):
             stamp = 2_000_000_000 + frame_number * 100_000_000
-            message = polygon_stamped_from_frame(Frame(stamp, 'cam', [Detection.create('toy', scene.keypoints,
+            keypoints = scene.keypoints + rng.normal(scale=0.5, size=scene.keypoints.shape)   # fresh noise
+            message = polygon_stamped_from_frame(Frame(stamp, 'cam', [Detection.create('toy', keypoints,
                                                                                         scene.weights, 0)]))
             certificates, poses, _, _ = estimator.send(message)
             values = status_values(certificates.status[0])
             pose = poses.poses[0].orientation
             published[stamp] = (values.get('track_id'), Rotation.from_quat([pose.x, pose.y, pose.z, pose.w]))
+            keypoints_sent[stamp] = keypoints.astype(np.float32).astype(float)   # as PolygonStamped carries them
+            return stamp
+        for frame_number in range(6):
+            send(frame_number)
             time.sleep(0.1)
         messages = certified.wait_for(1, TIMEOUT_S)
         assert messages
+        image = ImageModel(config.intrinsics)
+        newest_certified = 0
         for array in messages:
             stamp = stamp_to_ns(array.header.stamp)
             assert stamp in published and array.header.frame_id == 'cam'
@@ -241,14 +257,30 @@ def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_f
             track_id, rotation = published[stamp]
             assert track_id and entry.track_id == track_id
             proof = entry.certificate
-            assert proof.certified, proof.reason
-            assert proof.lower_bound <= proof.objective * (1 + 1e-9) + 1e-12
-            assert proof.relative_gap <= proof.gap_tolerance
-            orientation = entry.pose.orientation
+            orientation, position = entry.pose.orientation, entry.pose.position
             mine = Rotation.from_quat([orientation.x, orientation.y, orientation.z, orientation.w])
             assert np.degrees((mine * rotation.inv()).magnitude()) < 2.0
+            inliers = np.asarray(entry.inliers, dtype=bool)
+            corrected, _ = weak_perspective_keypoints(
+                mine.as_matrix(), np.array([position.x, position.y, position.z]),
+                metric_shape(TOY.shapes, np.asarray(entry.coefficients)), keypoints_sent[stamp], image, inliers)
+            problem = ShapeProblem.create(corrected, TOY.shapes, inliers.astype(float), 0.0, 1.0, 1.0)
+            independent = ShapeStar(TOY.shapes, certify_candidates=False).solve_problem(problem)
+            assert independent.certificate.certified
+            assert proof.lower_bound <= independent.objective * (1 + 1e-6) + 1e-9      # a valid bound
+            assert proof.objective >= independent.objective * (1 - 1e-3) - 1e-9       # nothing beats the optimum
+            if proof.certified:
+                assert proof.relative_gap <= proof.gap_tolerance
+                assert proof.objective <= independent.objective * (1 + 2e-3) + 1e-9   # it is that optimum
+                newest_certified = max(newest_certified, stamp)
+        assert newest_certified, [m.estimates[0].certificate.reason for m in messages]
         assert wait_until(lambda: any(status_values(s).get('background_certified', '0') != '0'
                                       for s in estimator.health_reports()), 10.0)
+        later = send(20)
+        entry = next(m for m in estimates.wait_for(7, TIMEOUT_S) if stamp_to_ns(m.header.stamp) == later).estimates[0]
+        carried = stamp_to_ns(entry.track_certified_stamp)
+        assert carried == (later if entry.certificate.certified else newest_certified) or carried > newest_certified
+        assert carried in published                   # always the stamp of a frame of the track
     finally:
         estimator.process.close()
 
