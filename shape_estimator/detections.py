@@ -33,6 +33,8 @@ class Detection:
     content invalid (e.g. an unknown category index); the pipeline then reports it as an
     error without solving. hints: extra starts for the solver (shape_estimator.perspective
     Hypothesis, e.g. a track's prediction; solvers without hypotheses ignore them).
+    certify: None (estimate the detection), or a shape_estimator.pipeline.CertifyRequest: certify
+    that published estimate of these keypoints instead (EstimationPipeline.process_detection).
     """
 
     category: str
@@ -41,6 +43,7 @@ class Detection:
     index: int
     rejection: str = ''
     hints: tuple = ()
+    certify: object | None = None
 
     @classmethod
     def create(cls, category: str, keypoints, scores, index: int) -> 'Detection':

@@ -34,6 +34,7 @@ exemplars) makes the search creep too; started from the trivial certificate f >=
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -70,6 +71,7 @@ class CandidateCertificate:
     evaluations: int          # spectra computed by the search
     found: bool               # the face spectra became PSD and lower_bound reaches the objective (FOUND_GAP)
     seconds: float
+    start_penalty: float = float('nan')   # the search's penalty at its start (its first spectrum)
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,12 @@ class CandidateFace:
     localizing_face: np.ndarray   # ... of [1, r*]
     point: np.ndarray         # a point of the affine set
     project: Callable         # orthogonal projection onto its direction space
+    least_norm: np.ndarray | None = None   # the least-norm point of the affine set
+
+    def nearest(self, start: np.ndarray) -> np.ndarray:
+        """The point of the affine set nearest ``start`` (a dual vector of the SCS form)."""
+        base = self.point if self.least_norm is None else self.least_norm
+        return base + self.project(np.asarray(start, dtype=float) - base)
 
 
 class CandidateCertifier:
@@ -178,18 +186,82 @@ class CandidateCertifier:
         # The least-norm d with A^T d = -q, then moved inside null(A^T) until F d = 0.
         point = -self._A_gram_inverse @ q
         point = point - self._project_null(Ft @ scipy.linalg.cho_solve(factor, F @ point))
+        least_norm = point
         if start is not None:
             point = point + project(np.asarray(start, dtype=float) - point)
         return CandidateFace(objective=objective,
                              scale=max(abs(objective), FOUND_FLOOR * abs(float(q[0])), 1e-300),
                              constrained=constrained, moment_face=_complement(moment_u),
-                             localizing_face=_complement(localizing_u), point=point, project=project)
+                             localizing_face=_complement(localizing_u), point=point, project=project,
+                             least_norm=least_norm)
 
     # ------------------------------------------------------------------ the search
+    def _spectra(self, face: 'CandidateFace', d: np.ndarray, margin: float = 0.0, gradient: bool = True):
+        """The search's penalty at dual d: (sum of squared parts of the face-restricted spectra
+        below ``margin``, the smallest face eigenvalue, what the negative eigenvalues cost the
+        bound (each block's smallest times its trace bound, as relaxation.valid_lower_bound
+        charges them), and the penalty's gradient in d before projection, or None). One
+        spectrum."""
+        relaxation = self.relaxation
+        constrained, free = face.constrained, ~face.constrained
+        moment_face, localizing_face = face.moment_face, face.localizing_face
+        total, smallest = 0.0, np.inf
+        moment_block = self._moment.unpack(d[self._moment.start:self._moment.stop][None])[0]
+        localizing_blocks = self._localizing.unpack(
+            d[self._localizing_start:self._localizing_stop].reshape(self._localizing_count, -1))
+        derivatives = []
+        # The moment block: only the eigenpairs below the margin matter (LAPACK's MRRR
+        # subset is about twice as fast as the full decomposition here).
+        reduced = moment_face.T @ moment_block @ moment_face
+        spectrum, basis = scipy.linalg.eigh(reduced, subset_by_value=(-np.inf, margin), driver='evr',
+                                            check_finite=False)
+        if len(spectrum):
+            smallest = float(spectrum[0])
+            negative = spectrum - margin
+            total += float(negative @ negative)
+            if gradient:
+                basis = moment_face @ basis
+                derivatives.append(((basis * (2.0 * negative)) @ basis.T)[None])
+        elif gradient:
+            derivatives.append(np.zeros((1, self._moment.size, self._moment.size)))
+        charge = max(-smallest, 0.0) * relaxation.moment_trace_bound if len(spectrum) else 0.0
+        for blocks, block_face in ((localizing_blocks[constrained], localizing_face[None]),
+                                   (localizing_blocks[free], None)):
+            if len(blocks) == 0:
+                derivatives.append(blocks)
+                continue
+            if block_face is None:
+                spectra, bases = np.linalg.eigh(blocks)
+            else:
+                spectra, bases = np.linalg.eigh(np.swapaxes(block_face, 1, 2) @ blocks @ block_face)
+                bases = block_face @ bases
+            smallest = min(smallest, float(spectra[:, 0].min()))
+            charge += float(np.sum(np.maximum(-spectra[:, 0], 0.0))) * relaxation.localizing_trace_bound
+            negative = np.minimum(spectra - margin, 0.0)
+            total += float(np.sum(negative ** 2))
+            if gradient:
+                derivatives.append((bases * (2.0 * negative)[:, None, :]) @ np.swapaxes(bases, 1, 2))
+        if not gradient:
+            return total, smallest, charge, None
+        full = np.zeros_like(d)
+        full[self._moment.start:self._moment.stop] = self._moment.pack(derivatives[0])[0]
+        localizing = np.empty((self._localizing_count, self._localizing.length))
+        localizing[constrained] = self._localizing.pack(derivatives[1])
+        localizing[free] = self._localizing.pack(derivatives[2])
+        full[self._localizing_start:self._localizing_stop] = localizing.ravel()
+        return total, smallest, charge, full
+
+    def start_penalty(self, face: 'CandidateFace', start: np.ndarray | None = None) -> float:
+        """The search's penalty (margin 0) where it would start from ``start`` (projected onto
+        the face's affine set; None: the face's own point): one spectrum. Lets a caller choose
+        between starts before searching (ShapeStar's dual warm start)."""
+        point = face.point if start is None else face.nearest(start)
+        return self._spectra(face, point, gradient=False)[0]
+
     def certify(self, q: np.ndarray, coefficients, rotation, max_evaluations: int = 30,
                 margin: float = 0.0, start: np.ndarray | None = None,
                 target_gap: float | None = None, stall_check: bool = True,
-                deadline: float = np.inf) -> CandidateCertificate:
+                deadline: float = np.inf, face: 'CandidateFace | None' = None) -> CandidateCertificate:
         """Search a dual certificate for the candidate (normalized coefficients in [0, 1); entries
         <= ACTIVE_COEFFICIENT are taken as c_k = 0).
 
@@ -200,14 +272,16 @@ class CandidateCertifier:
         needed for a bound within the caller's tolerance); ``found`` then means the valid bound
         is within it, else within FOUND_GAP. ``stall_check`` False searches the whole budget
         (an ill-conditioned basis makes the penalty creep for a long time before it closes the
-        gap); ``deadline`` (time.perf_counter) ends the search too."""
+        gap); ``deadline`` (time.perf_counter) ends the search too. ``face``: the candidate's
+        face (:meth:`face` of the same q and candidate) when the caller has it already."""
         tic = time.perf_counter()
         relaxation = self.relaxation
-        face = self.face(q, coefficients, rotation, start)
-        d0, project, constrained = face.point, face.project, face.constrained
-        moment_face, localizing_face = face.moment_face, face.localizing_face
+        if face is None:
+            face = self.face(q, coefficients, rotation, start)
+        elif start is not None:
+            face = dataclasses.replace(face, point=face.nearest(start))
+        d0, project = face.point, face.project
         objective, scale = face.objective, face.scale
-        free = ~constrained
         evaluations = 0
         found = {}
         history = []
@@ -221,43 +295,7 @@ class CandidateCertifier:
             # L-BFGS steps are combinations of projected gradients, so s stays in the range of
             # the projector (up to round-off, which the final valid bound absorbs).
             d = d0 + s
-            gradient = np.zeros_like(d)
-            total, smallest = 0.0, np.inf
-            moment_block = self._moment.unpack(d[self._moment.start:self._moment.stop][None])[0]
-            localizing_blocks = self._localizing.unpack(
-                d[self._localizing_start:self._localizing_stop].reshape(self._localizing_count, -1))
-            derivatives = []
-            # The moment block: only the eigenpairs below the margin matter (LAPACK's MRRR
-            # subset is about twice as fast as the full decomposition here).
-            reduced = moment_face.T @ moment_block @ moment_face
-            spectrum, basis = scipy.linalg.eigh(reduced, subset_by_value=(-np.inf, margin), driver='evr',
-                                                check_finite=False)
-            if len(spectrum):
-                smallest = float(spectrum[0])
-                negative = spectrum - margin
-                total += float(negative @ negative)
-                basis = moment_face @ basis
-                derivatives.append(((basis * (2.0 * negative)) @ basis.T)[None])
-            else:
-                derivatives.append(np.zeros((1, self._moment.size, self._moment.size)))
-            # What the negative eigenvalues cost the bound (relaxation.valid_lower_bound charges
-            # the smallest eigenvalue of each block times the block's trace bound).
-            charge = max(-smallest, 0.0) * relaxation.moment_trace_bound if len(spectrum) else 0.0
-            for blocks, face in ((localizing_blocks[constrained], localizing_face[None]),
-                                 (localizing_blocks[free], None)):
-                if len(blocks) == 0:
-                    derivatives.append(blocks)
-                    continue
-                if face is None:
-                    spectra, bases = np.linalg.eigh(blocks)
-                else:
-                    spectra, bases = np.linalg.eigh(np.swapaxes(face, 1, 2) @ blocks @ face)
-                    bases = face @ bases
-                smallest = min(smallest, float(spectra[:, 0].min()))
-                charge += float(np.sum(np.maximum(-spectra[:, 0], 0.0))) * relaxation.localizing_trace_bound
-                negative = np.minimum(spectra - margin, 0.0)
-                total += float(np.sum(negative ** 2))
-                derivatives.append((bases * (2.0 * negative)[:, None, :]) @ np.swapaxes(bases, 1, 2))
+            total, smallest, charge, gradient = self._spectra(face, d, margin)
             history.append(total)
             # A certifiable candidate's penalty falls superlinearly (to 0 within 10-30 spectra
             # here); an ill-conditioned or non-optimal one creeps: give up early.
@@ -268,11 +306,6 @@ class CandidateCertifier:
             if smallest >= margin or close_enough or evaluations >= max_evaluations or stalled:
                 found['d'] = d
                 raise Feasible
-            gradient[self._moment.start:self._moment.stop] = self._moment.pack(derivatives[0])[0]
-            localizing = np.empty((self._localizing_count, self._localizing.length))
-            localizing[constrained] = self._localizing.pack(derivatives[1])
-            localizing[free] = self._localizing.pack(derivatives[2])
-            gradient[self._localizing_start:self._localizing_stop] = localizing.ravel()
             return total, project(gradient)
 
         try:
@@ -287,7 +320,8 @@ class CandidateCertifier:
         # found means the valid bound itself reaches the candidate's objective.
         reached = (objective - lower) / scale <= (FOUND_GAP if target_gap is None else target_gap)
         return CandidateCertificate(lower_bound=lower, objective=objective, dual=d, evaluations=evaluations,
-                                    found=bool(reached), seconds=time.perf_counter() - tic)
+                                    found=bool(reached), seconds=time.perf_counter() - tic,
+                                    start_penalty=history[0] if history else float('nan'))
 
 
 class _BlockLayout:

@@ -28,6 +28,9 @@ class Estimate:
     weights: np.ndarray | None = None
     iterations: int = 0
     inner_solver: str = ''
+    # ShapeStar: the final dual of its certificate search (shape_star.DualState, to warm-start
+    # the search on a nearby problem: solve_problem(..., dual_start=...)); None when no search ran.
+    dual_state: object | None = None
 
     def shape(self, basis) -> np.ndarray:
         """The estimated 3D keypoints S = sum_k c_k B_k, (N, 3), in the model frame."""

@@ -29,6 +29,7 @@ shipped models).
 """
 from __future__ import annotations
 
+import collections
 import functools
 import time
 from dataclasses import dataclass, replace
@@ -412,6 +413,8 @@ TWIN_PLANARITY = 0.1
 # rotation is this close (degrees). Measured on noisy car views (1-2 px, 30 % outliers): the
 # certified optimum and the perspective estimate differ by 0.2 deg (median), 1.2 deg at most.
 CERTIFIED_ROTATION_DEG = 2.0
+# CameraShapeSharp.dual_states keeps the dual states of this many most recent keys (tracks).
+DUAL_STATE_KEYS = 64
 # Re-estimates of the noise level that weighs the shape prior in the final fit.
 PRIOR_ROUNDS = 2
 # Hypotheses whose rotations differ by more than this are different answers (degrees).
@@ -483,6 +486,44 @@ class CameraEstimate:
     prior_weight: float = 0.0
 
 
+class DualStates:
+    """The last dual certificate state (shape_star.DualState) of each of the ``capacity`` most
+    recently used keys (e.g. track ids): consecutive certificates of one object warm-start from
+    it (CameraShapeSharp.certify_estimate). Bounded: using a key makes it the newest, adding a
+    key beyond capacity drops the least recently used one."""
+
+    def __init__(self, capacity: int = DUAL_STATE_KEYS):
+        if int(capacity) < 1:
+            raise ProblemError('capacity', f'must be >= 1, got {capacity}')
+        self.capacity = int(capacity)
+        self._states = collections.OrderedDict()
+
+    def get(self, key: str):
+        """The key's state (None when unknown); the key becomes the most recent."""
+        state = self._states.get(key)
+        if state is not None:
+            self._states.move_to_end(key)
+        return state
+
+    def put(self, key: str, state) -> None:
+        """Keep ``state`` for ``key`` (None keeps the key's previous state, if any)."""
+        if state is None:
+            return
+        self._states[key] = state
+        self._states.move_to_end(key)
+        while len(self._states) > self.capacity:
+            self._states.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+    def __contains__(self, key) -> bool:
+        return key in self._states
+
+    def clear(self) -> None:
+        self._states.clear()
+
+
 class CameraShapeSharp:
     """Shape# through a camera: outlier-robust pose and shape of an exemplar model (a metric
     shape S(c) with c >= 0, sum c = 1) from one detection, without an initial guess. With
@@ -516,6 +557,10 @@ class CameraShapeSharp:
     4. Suspicion (``suspect``): fewer inliers than ``trusted_support``, or a distinct answer
        (rotation more than DISTINCT_ROTATION_DEG away) whose cost is within
        ``ambiguity_margin`` noise bounds squared of the winner's.
+
+    :meth:`certify_estimate` is step 3 alone for an estimate published earlier (a background
+    certifier), optionally warm-started from the dual of an earlier certificate of the same
+    object; ``dual_states`` (:class:`DualStates`) keeps those per key for a caller.
     """
 
     name = 'shape_sharp'
@@ -554,6 +599,7 @@ class CameraShapeSharp:
         self.gnc = ShapeSharp(self.basis, noise_bound, alpha=alpha, sx=1.0, sy=sy, **shape_sharp_options)
         self.certifier = self.gnc.certifier
         self.alpha, self.sx, self.sy = self.gnc.alpha, 1.0, sy
+        self.dual_states = DualStates()
 
     # ------------------------------------------------------------------ pieces
     def prior_weight(self, noise_px: float) -> float:
@@ -731,25 +777,38 @@ class CameraShapeSharp:
                     f'(cost {min(rivals):.4g} against {best.cost:.4g} px^2)')
         return ''
 
+    def _weak_form(self, problem: ShapeProblem, rotation, position, coefficients, inliers, source: str):
+        """The estimate's weak-perspective problem and form (step 3): eq. (11) on the inliers'
+        keypoints corrected to weak perspective by the estimate's depths, and the estimate in it
+        (rotation, translation in pixels, coefficients s c), not yet certified. Returns
+        (weak problem, weak Estimate, scale s, translation)."""
+        camera = self.image
+        shape = metric_shape(self.basis, coefficients)
+        corrected, reference_depth = weak_perspective_keypoints(rotation, position, shape, problem.keypoints,
+                                                                camera, inliers)
+        intrinsics = camera.intrinsics
+        scale = intrinsics.fx / reference_depth
+        translation = np.array([intrinsics.fx * position[0] / reference_depth + intrinsics.cx,
+                                intrinsics.fy * position[1] / reference_depth + intrinsics.cy])
+        weak_coefficients = scale * np.asarray(coefficients, float)
+        weak_problem = ShapeProblem(corrected, self.basis, np.where(inliers, problem.weights, 0.0),
+                                    problem.alpha, self.sx, self.sy)
+        objective = weak_problem.objective(rotation, translation, weak_coefficients)
+        weak = Estimate(rotation=np.asarray(rotation, float), translation=translation, coefficients=weak_coefficients,
+                        objective=objective, certificate=Certificate.none(''), solver=self.name,
+                        inliers=inliers, weights=inliers.astype(float), inner_solver=source)
+        return weak_problem, weak, scale, translation
+
     def _estimate(self, problem: ShapeProblem, best: RobustFit, camera: ImageModel, suspect: str,
                   start: float, prior_weight: float) -> CameraEstimate:
         fit, inliers = best.fit, best.inliers
         shape = metric_shape(self.basis, fit.coefficients)
-        corrected, reference_depth = weak_perspective_keypoints(fit.rotation, fit.position, shape,
-                                                                problem.keypoints, camera, inliers)
+        weak_problem, weak, scale, translation = self._weak_form(problem, fit.rotation, fit.position,
+                                                                 fit.coefficients, inliers, best.source)
         intrinsics = camera.intrinsics
-        scale = intrinsics.fx / reference_depth
-        translation = np.array([intrinsics.fx * fit.position[0] / reference_depth + intrinsics.cx,
-                                intrinsics.fy * fit.position[1] / reference_depth + intrinsics.cy])
-        coefficients = scale * fit.coefficients
-        weak_problem = ShapeProblem(corrected, self.basis, np.where(inliers, problem.weights, 0.0),
-                                    problem.alpha, self.sx, self.sy)
-        objective = weak_problem.objective(fit.rotation, translation, coefficients)
         rms = float(np.sqrt(np.mean(fit.residual_norms_sq()[inliers]))) if np.any(inliers) else float('inf')
-        weak = Estimate(rotation=fit.rotation, translation=translation, coefficients=coefficients,
-                        objective=objective, certificate=Certificate.none(''), solver=self.name,
-                        inliers=inliers, weights=inliers.astype(float), inner_solver=best.source)
-        weak = replace(self._certified(weak_problem, weak), solve_time_s=time.perf_counter() - start)
+        certified, _ = self._certified(weak_problem, weak)
+        weak = replace(certified, solve_time_s=time.perf_counter() - start)
         information, gradient = shape_information(fit, np.where(inliers, problem.weights, 0.0), self.basis, camera)
         weak_position = fit.position
         if not camera.weak and np.count_nonzero(inliers) >= 3:
@@ -760,20 +819,46 @@ class CameraShapeSharp:
                               suspect, rms, weak_position, self.intrinsics is not None, best.cost,
                               information, gradient, prior_weight)
 
-    def _certified(self, weak_problem: ShapeProblem, weak: Estimate) -> Estimate:
+    def certify_estimate(self, keypoints, weights, estimate: CameraEstimate, dual_state=None):
+        """Certify an estimate published earlier (e.g. by :meth:`solve` on these keypoints, in
+        another process): step 3 of the class docstring alone, on the estimate's own inliers
+        (``estimate.weak.inliers``) with the keypoints corrected by its own depths; no hypothesis
+        search, no refit. The same code as the certificate of :meth:`solve`, so for the
+        keypoints it was solved on the result is what solve would have certified.
+
+        ``dual_state``: a shape_star.DualState of an earlier certificate of the same object
+        (what this method returned for its previous frame), from which Shape*'s dual certificate
+        search may start (ShapeStar's dual_start_rule chooses; it changes the speed, never what
+        is certified). Returns (the estimate with ``weak`` replaced by the new weak form and its
+        certificate, solve_time_s the time of this call; the DualState where this search ended,
+        None when none ran)."""
+        start = time.perf_counter()
+        problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
+        inliers = np.asarray(estimate.weak.inliers, dtype=bool) & (problem.weights > 0)
+        weak_problem, weak, _, _ = self._weak_form(problem, estimate.rotation, estimate.position,
+                                                   estimate.coefficients, inliers, estimate.weak.inner_solver)
+        certified, state = self._certified(weak_problem, weak, dual_state)
+        return replace(estimate, weak=replace(certified, solve_time_s=time.perf_counter() - start)), state
+
+    def _certified(self, weak_problem: ShapeProblem, weak: Estimate, dual_state=None):
         """The weak-perspective form of the estimate with what Shape* proves on eq. (11) for the
         corrected inliers: when it certifies the global optimum and that optimum's rotation is
         within CERTIFIED_ROTATION_DEG of the estimate's, the weak form becomes that certified
         optimum (its objective, bound and gap agree); otherwise the estimate's own weak form,
-        not certified, with the problem's valid lower bound and the gap to it."""
+        not certified, with the problem's valid lower bound and the gap to it. ``dual_state``:
+        where Shape*'s certificate search may start (ShapeStar.solve_problem's dual_start).
+        Returns (that Estimate, the DualState where the search ended or None); the Estimate
+        itself carries no dual state (it travels with every published estimate)."""
         certifier = self.certifier
         if certifier.collinear_basis and certifier.certify_evaluations == 0 and not certifier.sdp_fallback:
             return replace(weak, certificate=Certificate.none(
-                'not searched: certify_evaluations is 0 for this nearly collinear basis and there is no SDP fallback'))
+                'not searched: certify_evaluations is 0 for this nearly collinear basis and there is no SDP fallback')), None
         try:
-            solved = certifier.solve_problem(weak_problem, initial_guess=(weak.rotation, weak.coefficients))
+            solved = certifier.solve_problem(weak_problem, initial_guess=(weak.rotation, weak.coefficients),
+                                             dual_start=dual_state)
         except ProblemError as error:
-            return replace(weak, certificate=Certificate.none(f'not certified: {error}'))
+            return replace(weak, certificate=Certificate.none(f'not certified: {error}')), None
+        state, solved = solved.dual_state, replace(solved, dual_state=None)
         bound = solved.certificate
         inliers = int(np.count_nonzero(weak_problem.weights > 0))
         apart = rotation_angle_deg(solved.rotation, weak.rotation)
@@ -781,11 +866,11 @@ class CameraShapeSharp:
             reason = (f'certified: the global optimum of eq. (11) on the {inliers} inliers corrected to weak '
                       f'perspective (relative gap {bound.relative_gap:.2g}) is {apart:.2f} deg from this rotation')
             return replace(solved, certificate=replace(bound, reason=reason), solver=self.name,
-                           inliers=weak.inliers, weights=weak.weights, inner_solver=weak.inner_solver)
+                           inliers=weak.inliers, weights=weak.weights, inner_solver=weak.inner_solver), state
         zero = np.zeros_like(weak.coefficients)
         reference = weak_problem.objective(weak.rotation, weak_problem.optimal_translation(weak.rotation, zero), zero)
         gap = relative_gap(weak.objective, bound.lower_bound, reference)
         why = (f'the certified optimum of eq. (11) on the corrected inliers is {apart:.1f} deg away'
                if bound.certified else f'eq. (11) on the corrected inliers: {bound.reason}')
         return replace(weak, certificate=replace(bound, certified=False, relative_gap=gap,
-                                                 reason=f'not certified: {why}'))
+                                                 reason=f'not certified: {why}')), state

@@ -139,6 +139,21 @@ class PipelineConfig:
 
 
 @dataclass(frozen=True)
+class CertifyRequest:
+    """Certify a published estimate instead of solving (Detection.certify).
+
+    estimate: the CameraEstimate published for the detection's keypoints (shape_sharp);
+    key: what the certificates of one object share, e.g. its track id: consecutive requests of
+    one key warm-start the dual certificate search from that key's last final dual (the
+    solver keeps them for the DUAL_STATE_KEYS most recent keys, see
+    CameraShapeSharp.dual_states). Picklable (it crosses to the solver processes).
+    """
+
+    estimate: CameraEstimate
+    key: str = ''
+
+
+@dataclass(frozen=True)
 class DetectionResult:
     """The outcome for one detection: an estimate, or an error message saying why not.
 
@@ -261,7 +276,15 @@ class EstimationPipeline:
         return FrameResult(frame.stamp_ns, frame.frame_id, results, (time.perf_counter() - start) * 1e3)
 
     def process_detection(self, detection: Detection) -> DetectionResult:
-        """Estimate one detection; every failure becomes a result with ``error`` set."""
+        """Estimate one detection; every failure becomes a result with ``error`` set.
+
+        With ``detection.certify`` (a CertifyRequest) the published estimate it holds is
+        certified instead (CameraShapeSharp.certify_estimate on the detection's keypoints and
+        weights, the estimate's own inliers, no hypothesis search), warm-started from the dual
+        of the request key's previous certificate, which the solver keeps; the result is built
+        as for an estimate (its ``estimate`` the new weak form with the certificate, ``camera``
+        the request's estimate with that weak form, ``solve_ms`` the certificate's time).
+        Solvers other than shape_sharp give an error result."""
         try:
             keypoints, weights = self.weights_for(detection)
         except ProblemError as error:
@@ -269,7 +292,9 @@ class EstimationPipeline:
         solver = self.solver_for(detection.category)
         start = time.perf_counter()
         try:
-            if isinstance(solver, CameraShapeSharp):
+            if detection.certify is not None:
+                estimate = self._certify(solver, detection.certify, keypoints, weights)
+            elif isinstance(solver, CameraShapeSharp):
                 estimate = solver.solve(keypoints, weights, hypotheses=detection.hints)
             else:
                 estimate = solver.solve(keypoints, weights)
@@ -284,6 +309,21 @@ class EstimationPipeline:
             return self._result(detection, keypoints, weights, estimate, solve_ms)
         except ProblemError as error:
             return self._error(detection, str(error), solve_ms)
+
+    def _certify(self, solver, request, keypoints, weights) -> CameraEstimate:
+        """The dispatch of a CertifyRequest (see process_detection)."""
+        if not isinstance(solver, CameraShapeSharp):
+            raise ProblemError('certify', f'certifying a published estimate needs the {CameraShapeSharp.name} '
+                               f'solver, not {self.config.solver}')
+        if not isinstance(request, CertifyRequest) or not isinstance(request.estimate, CameraEstimate):
+            raise ProblemError('certify', f'expected a CertifyRequest holding a CameraEstimate, '
+                               f'got {type(request).__name__}')
+        if request.estimate.weak.inliers is None or len(request.estimate.weak.inliers) != len(weights):
+            raise ProblemError('certify', 'the estimate\'s inliers do not match the detection\'s keypoints')
+        key = str(request.key)
+        found, state = solver.certify_estimate(keypoints, weights, request.estimate, solver.dual_states.get(key))
+        solver.dual_states.put(key, state)
+        return found
 
     def weights_for(self, detection: Detection) -> tuple[np.ndarray, np.ndarray]:
         """Validate a detection against its model and return (keypoints, weights) for eq. (11):

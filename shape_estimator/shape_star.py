@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scs
@@ -40,6 +41,14 @@ SEARCH_GAP_FRACTION = 0.5
 # the least-norm start never certifies those (measured on the car: 0 of 6 in 300 spectra), so
 # it starts from the trivial certificate at once.
 COLLINEAR_BASIS = 1e-2
+# Dual warm starts (DualState, solve_problem's dual_start): how the search's start is chosen.
+# 'select': from the carried dual when its starting penalty is below WARM_START_RATIO times the
+# trivial certificate's (both starts' penalties cost one spectrum each, counted in the budget),
+# else from the trivial certificate; 'warm': from the carried dual whenever there is one;
+# 'shipped': always from the trivial certificate; 'split': the start of lower penalty with half
+# the budget, then, when that did not certify, the other with the rest.
+DUAL_START_RULES = ('select', 'warm', 'shipped', 'split')
+WARM_START_RATIO = 0.2
 
 
 def basis_condition(basis: np.ndarray) -> float:
@@ -64,6 +73,78 @@ def moment_relaxation(num_shapes: int, relaxation: str = 'stiefel') -> MomentRel
     if relaxation not in RELAXATIONS:
         raise ProblemError('relaxation', f'unknown relaxation {relaxation!r}; choose one of {RELAXATIONS}')
     return MomentRelaxation(num_shapes, full=relaxation == 'full', stiefel=relaxation == 'stiefel')
+
+
+@dataclass(frozen=True)
+class DualState:
+    """Where a dual certificate search ended, to start the search of a nearby problem (the next
+    frame of one object) from it: ShapeStar.solve_problem(..., dual_start=state).
+
+    dual: the search's final dual vector (SCS form, in the normalized units of the problem it
+    searched); gram: relaxation.objective_gram_dual of that problem, the data term's share of a
+    dual (the rest, dual - gram, are the constraint multipliers, which carry over to another
+    problem); coefficient_scale: that problem's NormalizedProblem.coefficient_scale (caller
+    coefficients per normalized one), to carry the dual to a problem normalized otherwise
+    (:func:`carried_dual`); relaxation: (K, relaxation name) it belongs to; certified: whether
+    its valid bound certified that problem; evaluations: the spectra it took; start: the start
+    it took ('shipped': the trivial certificate, or 'warm': a carried dual). A DualState only
+    changes where a search starts, never what is certified (only the valid lower bound of the
+    final dual decides).
+    """
+
+    dual: np.ndarray
+    gram: np.ndarray
+    coefficient_scale: np.ndarray
+    relaxation: tuple
+    certified: bool
+    evaluations: int
+    start: str = 'shipped'
+
+
+def _dual_row_exponents(relaxation: MomentRelaxation) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of the conic data A (per dual entry): the exponents of c of its monomials (rows x K)
+    and whether the row is homogeneous in c (every monomial of the row has the same exponents:
+    all but the rows of the localizing matrices of 1 - c_k^2)."""
+    cached = getattr(relaxation, '_dual_row_exponents', None)
+    if cached is not None:
+        return cached
+    K = relaxation.num_shapes
+    exponents = np.zeros((relaxation.num_moments, K))
+    for index, monomial in enumerate(relaxation.monomials):
+        for variable in monomial:
+            if variable < K:
+                exponents[index, variable] += 1.0
+    A = relaxation.A.tocsr()
+    rows = np.zeros((A.shape[0], K))
+    homogeneous = np.ones(A.shape[0], dtype=bool)
+    for row in range(A.shape[0]):
+        columns = A.indices[A.indptr[row]:A.indptr[row + 1]]
+        if len(columns) == 0:
+            continue
+        rows[row] = exponents[columns[0]]
+        homogeneous[row] = bool(np.all(exponents[columns] == exponents[columns[0]]))
+    relaxation._dual_row_exponents = (rows, homogeneous)
+    return rows, homogeneous
+
+
+def carried_dual(relaxation: MomentRelaxation, state: DualState, normalized: NormalizedProblem,
+                 gram: np.ndarray | None = None) -> np.ndarray:
+    """The warm start a DualState gives the search of ``normalized``: the previous final dual plus
+    the change of the data term (gram of the new problem minus the old one's), so that the
+    constraint multipliers carry over and A^T d = -q holds for the new objective. When the
+    normalizations differ (c_n' = t c_n with t = old coefficient_scale / new), the constraint
+    part is carried to the new variables first: a dual entry whose row is homogeneous of
+    exponents a in c is divided by t^a (exact for the equalities, the moment matrix (a
+    congruence) and the localizing matrices of c_k >= 0; those of 1 - c_k^2 are kept as they
+    are). The search projects the start onto the candidate's face either way."""
+    if gram is None:
+        gram = relaxation.objective_gram_dual(normalized)
+    carried = np.asarray(state.dual, float) - np.asarray(state.gram, float)
+    ratio = np.asarray(state.coefficient_scale, float) / normalized.coefficient_scale
+    if not np.allclose(ratio, 1.0, rtol=1e-12, atol=0.0):
+        exponents, homogeneous = _dual_row_exponents(relaxation)
+        carried = carried * np.where(homogeneous, np.exp(-(exponents @ np.log(ratio))), 1.0)
+    return carried + gram
 
 
 @functools.lru_cache(maxsize=16)
@@ -91,7 +172,9 @@ class ShapeStar:
     certified, instead of solving the SDP: bounded latency for live streams),
     ``certify_evaluations`` (spectra allowed to the search started from the trivial
     certificate, the one used for nearly collinear bases such as the shipped exemplar models,
-    see COLLINEAR_BASIS; 0: such bases are not searched; ``time_limit_s`` bounds it too).
+    see COLLINEAR_BASIS; 0: such bases are not searched; ``time_limit_s`` bounds it too),
+    ``dual_start_rule`` and ``warm_start_ratio`` (how that search uses a ``dual_start`` of
+    solve_problem: DUAL_START_RULES, WARM_START_RATIO).
     """
 
     name = 'shape_star'
@@ -100,7 +183,8 @@ class ShapeStar:
                  gap_tolerance: float = 1e-3, eps: float = 1e-8, refine_eps: float = 1e-10,
                  max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
                  max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel',
-                 certify_candidates: bool = True, sdp_fallback: bool = True, certify_evaluations: int = 150):
+                 certify_candidates: bool = True, sdp_fallback: bool = True, certify_evaluations: int = 150,
+                 dual_start_rule: str = 'select', warm_start_ratio: float = WARM_START_RATIO):
         self.basis = validate_basis(basis)
         self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
@@ -117,7 +201,14 @@ class ShapeStar:
             raise ProblemError('max_bound_expansions', 'must be >= 0')
         if certify_evaluations < 0:
             raise ProblemError('certify_evaluations', f'must be >= 0, got {certify_evaluations}')
+        if dual_start_rule not in DUAL_START_RULES:
+            raise ProblemError('dual_start_rule', f'unknown rule {dual_start_rule!r}; choose one of {DUAL_START_RULES}')
+        if not (np.isfinite(warm_start_ratio) and warm_start_ratio > 0):
+            raise ProblemError('warm_start_ratio', f'must be > 0, got {warm_start_ratio}')
         self.certify_evaluations = int(certify_evaluations)
+        self.dual_start_rule = dual_start_rule
+        self.warm_start_ratio = float(warm_start_ratio)
+        self.relaxation_name = relaxation
         self.collinear_basis = basis_condition(self.basis) < COLLINEAR_BASIS
         self.time_limit_s = float(time_limit_s)
         self.gap_tolerance = float(gap_tolerance)
@@ -141,15 +232,19 @@ class ShapeStar:
         problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
         return self.solve_problem(problem)
 
-    def solve_problem(self, problem: ShapeProblem, initial_guess=None) -> Estimate:
+    def solve_problem(self, problem: ShapeProblem, initial_guess=None, dual_start: DualState | None = None) -> Estimate:
         """Solve a validated problem. ``initial_guess`` = (rotation, coefficients in caller units),
         e.g. from a local solver or the previous frame, warm-starts SCS at its rank-one moment
-        vector; it changes the speed, never what is certified."""
+        vector; ``dual_start`` (the ``dual_state`` of an earlier estimate, e.g. of the previous
+        frame of the same object) may start the dual certificate search of a nearly collinear
+        basis (see carried_dual and DUAL_START_RULES). Both change the speed, never what is
+        certified. The estimate's ``dual_state`` is where that search ended (None when it did
+        not run)."""
         start = time.perf_counter()
         factor = self.coefficient_bound
         for expansion in range(self.max_bound_expansions + 1):
             normalized = NormalizedProblem.from_problem(problem, factor)
-            result = self._solve_normalized(normalized, initial_guess)
+            result = self._solve_normalized(normalized, initial_guess, dual_start)
             if not result['bound_active'] or expansion == self.max_bound_expansions:
                 break
             factor *= 2.0
@@ -170,12 +265,13 @@ class ShapeStar:
                 return self._stages[stage].solve(warm_start=True)
             return self._stages[stage].solve(warm_start=True, x=warm[0], y=warm[1], s=warm[2])
 
-    def _solve_normalized(self, normalized: NormalizedProblem, initial_guess=None) -> dict:
+    def _solve_normalized(self, normalized: NormalizedProblem, initial_guess=None, dual_start=None) -> dict:
         relaxation = self.relaxation
         q = relaxation.objective_vector(normalized)
         reference = float(q[0])
         warm = None
         best = None
+        dual_state = None
         if initial_guess is not None:
             guess_c = np.clip(normalized.to_normalized_coefficients(initial_guess[1]), 0.0, 1.0)
             guess_r = initial_guess[0]
@@ -190,7 +286,8 @@ class ShapeStar:
                 best.update(q=q, status='candidate touches the coefficient box; SDP fallback off')
                 return best      # solve_problem expands the box and tries again
             if self.certifier is not None and not best['bound_active']:
-                best = self._certify_candidate(normalized, q, best)
+                best = self._certify_candidate(normalized, q, best, dual_start)
+                dual_state = best.get('dual_state')
                 if relative_gap(best['value'], best['lower'], reference) <= self.gap_tolerance:
                     best['q'] = q
                     return best
@@ -212,12 +309,15 @@ class ShapeStar:
                 break
             warm = (solution['x'], solution['y'], solution['s'])
         best['q'] = q
+        best['dual_state'] = dual_state
         return best
 
-    def _certify_candidate(self, normalized: NormalizedProblem, q: np.ndarray, candidate: dict) -> dict:
+    def _certify_candidate(self, normalized: NormalizedProblem, q: np.ndarray, candidate: dict,
+                           dual_start: DualState | None = None) -> dict:
         """The candidate with the lower bound of a dual certificate search (dual_certificate.py):
         within the gap tolerance it certifies the candidate; otherwise it is still a valid bound,
-        which the SDP's may improve."""
+        which the SDP's may improve. With a nearly collinear basis the result carries the
+        search's DualState (``dual_state``)."""
         coefficients = np.where(candidate['coefficients'] <= ACTIVE_COEFFICIENT, 0.0, candidate['coefficients'])
         value = normalized.objective(candidate['rotation'], coefficients)
         candidate = dict(candidate, coefficients=coefficients, value=value)
@@ -232,24 +332,74 @@ class ShapeStar:
             # well-conditioned bases; gives up early (the stall rule) on non-optimal candidates,
             # which no start certifies (measured on 13 Sec. 7.1 problems: the other start,
             # below, takes 10-20 spectra where this one takes 7-12, and certified none it missed).
-            search = dict()
+            found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target,
+                                           deadline=deadline)
+            lower, evaluations, state = found.lower_bound, found.evaluations, None
         elif self.certify_evaluations > 0:
             # From the trivial certificate f >= 0 (relaxation.objective_gram_dual): close to the
-            # certificate of a small-residual fit, what nearly collinear exemplar bases need.
-            search = dict(max_evaluations=self.certify_evaluations, stall_check=False,
-                          start=self.relaxation.objective_gram_dual(normalized))
+            # certificate of a small-residual fit, what nearly collinear exemplar bases need; or
+            # from a carried dual (dual_start, the rule of dual_start_rule).
+            lower, evaluations, state = self._search_collinear(normalized, q, coefficients, candidate['rotation'],
+                                                               value, target, deadline, dual_start)
         else:
             return dict(candidate, lower=float('-inf'), ratio=float('nan'), rank=0,
                         status='no dual certificate search (nearly collinear basis and certify_evaluations = 0)')
-        found = self.certifier.certify(q, coefficients, candidate['rotation'], target_gap=target,
-                                       deadline=deadline, **search)
         # Only the valid bound decides (a dual residual or a negative eigenvalue is charged to it).
-        if relative_gap(value, found.lower_bound, reference) > self.gap_tolerance:
-            return dict(candidate, lower=found.lower_bound, ratio=float('nan'), rank=0,
-                        status=f'no dual certificate found for the local candidate ({found.evaluations} spectra)')
+        if relative_gap(value, lower, reference) > self.gap_tolerance:
+            return dict(candidate, lower=lower, ratio=float('nan'), rank=0, dual_state=state,
+                        status=f'no dual certificate found for the local candidate ({evaluations} spectra)')
         # The relaxation's optimum is within the gap of a rank-one point: the candidate's.
-        return dict(candidate, lower=found.lower_bound, ratio=float('inf'), rank=1,
-                    status=f'dual certificate of a local candidate ({found.evaluations} spectra)')
+        return dict(candidate, lower=lower, ratio=float('inf'), rank=1, dual_state=state,
+                    status=f'dual certificate of a local candidate ({evaluations} spectra)')
+
+    def _search_collinear(self, normalized, q, coefficients, rotation, value, target, deadline,
+                          dual_start: DualState | None):
+        """The search of a nearly collinear basis within certify_evaluations spectra, from the
+        trivial certificate or a carried dual (dual_start_rule): (valid lower bound, spectra
+        used (the starts' penalties included), DualState of the final dual)."""
+        certifier, relaxation = self.certifier, self.relaxation
+        reference = float(q[0])
+        gram = relaxation.objective_gram_dual(normalized)
+        budget = self.certify_evaluations
+        usable = (dual_start is not None and self.dual_start_rule != 'shipped'
+                  and tuple(dual_start.relaxation) == (normalized.num_shapes, self.relaxation_name)
+                  and len(dual_start.dual) == len(gram))
+        face = certifier.face(q, coefficients, rotation)
+        starts = [('shipped', gram)]
+        used = 0
+        if usable:
+            warm = carried_dual(relaxation, dual_start, normalized, gram)
+            if self.dual_start_rule == 'warm':
+                starts = [('warm', warm)]
+            else:
+                shipped_penalty = certifier.start_penalty(face, gram)
+                warm_penalty = certifier.start_penalty(face, warm)
+                used = 2
+                if self.dual_start_rule == 'select':
+                    if warm_penalty < self.warm_start_ratio * shipped_penalty:
+                        starts = [('warm', warm)]
+                else:   # 'split': the lower penalty first
+                    starts = [('shipped', gram), ('warm', warm)]
+                    if warm_penalty < self.warm_start_ratio * shipped_penalty:
+                        starts.reverse()
+        found, name = None, 'shipped'
+        for position, (name, start) in enumerate(starts):
+            left = budget - used
+            if left <= 0:
+                break
+            allowed = left if position == len(starts) - 1 else max(1, (budget - used) // 2)
+            found = certifier.certify(q, coefficients, rotation, max_evaluations=allowed, stall_check=False,
+                                      start=start, target_gap=target, deadline=deadline, face=face)
+            used += found.evaluations
+            if relative_gap(value, found.lower_bound, reference) <= self.gap_tolerance:
+                break
+        if found is None:
+            return float('-inf'), used, None
+        certified = relative_gap(value, found.lower_bound, reference) <= self.gap_tolerance
+        state = DualState(dual=found.dual, gram=gram, coefficient_scale=normalized.coefficient_scale.copy(),
+                          relaxation=(normalized.num_shapes, self.relaxation_name), certified=bool(certified),
+                          evaluations=int(used), start=name)
+        return found.lower_bound, used, state
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
         """Valid lower bound, rounding (Prop. 7), polish, and the coefficient-bound check."""
@@ -325,6 +475,7 @@ class ShapeStar:
             certificate=certificate,
             solver=self.name,
             solve_time_s=elapsed,
+            dual_state=result.get('dual_state'),
         )
 
 
