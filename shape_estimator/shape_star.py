@@ -87,7 +87,8 @@ class DualState:
     coefficients per normalized one), to carry the dual to a problem normalized otherwise
     (:func:`carried_dual`); relaxation: (K, relaxation name) it belongs to; certified: whether
     its valid bound certified that problem; evaluations: the spectra it took; start: the start
-    it took ('shipped': the trivial certificate, or 'warm': a carried dual). A DualState only
+    it took first ('shipped': the trivial certificate, or 'warm': a carried dual);
+    start_penalty: the search's penalty there (CandidateCertifier.start_penalty). A DualState only
     changes where a search starts, never what is certified (only the valid lower bound of the
     final dual decides).
     """
@@ -99,6 +100,7 @@ class DualState:
     certified: bool
     evaluations: int
     start: str = 'shipped'
+    start_penalty: float = float('nan')
 
 
 def _dual_row_exponents(relaxation: MomentRelaxation) -> tuple[np.ndarray, np.ndarray]:
@@ -382,7 +384,7 @@ class ShapeStar:
                     starts = [('shipped', gram), ('warm', warm)]
                     if warm_penalty < self.warm_start_ratio * shipped_penalty:
                         starts.reverse()
-        found, name = None, 'shipped'
+        found, name, first = None, 'shipped', None
         for position, (name, start) in enumerate(starts):
             left = budget - used
             if left <= 0:
@@ -391,6 +393,7 @@ class ShapeStar:
             found = certifier.certify(q, coefficients, rotation, max_evaluations=allowed, stall_check=False,
                                       start=start, target_gap=target, deadline=deadline, face=face)
             used += found.evaluations
+            first = first or (name, found.start_penalty)
             if relative_gap(value, found.lower_bound, reference) <= self.gap_tolerance:
                 break
         if found is None:
@@ -398,7 +401,7 @@ class ShapeStar:
         certified = relative_gap(value, found.lower_bound, reference) <= self.gap_tolerance
         state = DualState(dual=found.dual, gram=gram, coefficient_scale=normalized.coefficient_scale.copy(),
                           relaxation=(normalized.num_shapes, self.relaxation_name), certified=bool(certified),
-                          evaluations=int(used), start=name)
+                          evaluations=int(used), start=first[0], start_penalty=float(first[1]))
         return found.lower_bound, used, state
 
     def _round_and_bound(self, normalized: NormalizedProblem, q: np.ndarray, solution: dict) -> dict:
