@@ -67,7 +67,8 @@ class TruthDetection:
     optical frame (None without a metric camera); translation_px (2,): weak-perspective image
     translation of eq. (15) (the weak-perspective approximation under full perspective);
     inliers (N,): the keypoint was measured at its true image position; observed (N,): it was
-    measured at all (False for missing keypoints, which count neither way)."""
+    measured at all (False for missing keypoints, which count neither way); track_id: the
+    object's persistent id across frames (streams; None for independent views)."""
 
     index: int
     category: str
@@ -77,15 +78,17 @@ class TruthDetection:
     translation_px: np.ndarray | None = None
     inliers: np.ndarray | None = None
     observed: np.ndarray | None = None
+    track_id: int | None = None
 
     def to_dict(self) -> dict:
+        extra = {} if self.track_id is None else {'track_id': int(self.track_id)}
         return {'index': self.index, 'category': self.category,
                 'rotation': np.asarray(self.rotation).tolist(),
                 'coefficients': np.asarray(self.coefficients).tolist(),
                 'position': None if self.position is None else np.asarray(self.position).tolist(),
                 'translation_px': None if self.translation_px is None else np.asarray(self.translation_px).tolist(),
                 'inliers': None if self.inliers is None else [bool(v) for v in self.inliers],
-                'observed': None if self.observed is None else [bool(v) for v in self.observed]}
+                'observed': None if self.observed is None else [bool(v) for v in self.observed], **extra}
 
     @classmethod
     def from_dict(cls, data: Mapping, where: str = 'detection') -> 'TruthDetection':
@@ -96,7 +99,8 @@ class TruthDetection:
                        position=_array(data.get('position'), (3,), what=f'{where}.position'),
                        translation_px=_array(data.get('translation_px'), (2,), what=f'{where}.translation_px'),
                        inliers=_array(data.get('inliers'), dtype=bool, what=f'{where}.inliers'),
-                       observed=_array(data.get('observed'), dtype=bool, what=f'{where}.observed'))
+                       observed=_array(data.get('observed'), dtype=bool, what=f'{where}.observed'),
+                       track_id=None if data.get('track_id') is None else int(data['track_id']))
         except KeyError as error:
             raise EvaluationError(f'{where}: missing field {error.args[0]!r}') from None
         except (TypeError, ValueError) as error:
@@ -108,17 +112,23 @@ class TruthDetection:
 @dataclass(frozen=True)
 class TruthFrame:
     """One synthesized frame: its stamp (the input's header stamp, or the bag timestamp of a
-    header-less input), its number in the sequence, the scene's outlier rate, the detections."""
+    header-less input), its number in the sequence, the scene's outlier rate, the detections;
+    in a stream, ``undetected``: the track ids of the objects in the scene that gave no
+    detection in this frame (None for independent views)."""
 
     stamp_ns: int
     frame: int
     outlier_rate: float
     detections: tuple = ()
     models: Mapping = field(default_factory=dict)   # category -> model file, as synthesized
+    undetected: tuple | None = None
 
     def to_dict(self) -> dict:
-        return {'stamp_ns': int(self.stamp_ns), 'frame': int(self.frame), 'outlier_rate': float(self.outlier_rate),
+        data = {'stamp_ns': int(self.stamp_ns), 'frame': int(self.frame), 'outlier_rate': float(self.outlier_rate),
                 'models': dict(self.models), 'detections': [d.to_dict() for d in self.detections]}
+        if self.undetected is not None:
+            data['undetected'] = [int(t) for t in self.undetected]
+        return data
 
     @classmethod
     def from_dict(cls, data: Mapping) -> 'TruthFrame':
@@ -130,7 +140,9 @@ class TruthFrame:
                                for i, d in enumerate(data['detections']))
             return cls(stamp_ns=int(data['stamp_ns']), frame=int(data['frame']),
                        outlier_rate=float(data['outlier_rate']), detections=detections,
-                       models=dict(data.get('models') or {}))
+                       models=dict(data.get('models') or {}),
+                       undetected=(None if data.get('undetected') is None
+                                   else tuple(int(t) for t in data['undetected'])))
         except KeyError as error:
             raise EvaluationError(f'{where}: missing field {error.args[0]!r}') from None
 
@@ -140,7 +152,9 @@ class EstimatedDetection:
     """What the estimator said about one detection. ``failed``: rejected or solver failure
     (ERROR status; no pose). position: metric when ``metric``, else (t_u, t_v, 0) pixels.
     coefficients: any positive scaling (compared after normalization). inliers: (N,) bool
-    when the estimator reports which keypoints it kept; inlier_count otherwise."""
+    when the estimator reports which keypoints it kept; inlier_count otherwise. track_id: the
+    estimator's track of the detection ('' untracked); fused_coefficients: that track's fused
+    shape (any positive scaling)."""
 
     index: int
     failed: bool
@@ -154,6 +168,8 @@ class EstimatedDetection:
     solve_ms: float = float('nan')
     inliers: np.ndarray | None = None
     inlier_count: int | None = None
+    track_id: str = ''
+    fused_coefficients: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -171,7 +187,7 @@ def estimated_frame(result, stamp_ns: int | None = None) -> EstimatedFrame:
     for item in result.results:
         if not item.ok:
             detections.append(EstimatedDetection(index=item.index, failed=True, message=item.error,
-                                                 solve_ms=item.solve_ms))
+                                                 solve_ms=item.solve_ms, track_id=item.track_id))
             continue
         estimate = item.estimate
         inliers = None if estimate.inliers is None else np.asarray(estimate.inliers, dtype=bool)
@@ -180,7 +196,8 @@ def estimated_frame(result, stamp_ns: int | None = None) -> EstimatedFrame:
             message=estimate.certificate.reason, rotation=item.rotation, position=np.asarray(item.position),
             metric=item.metric, coefficients=np.asarray(item.coefficients),
             relative_gap=float(estimate.certificate.relative_gap), solve_ms=item.solve_ms,
-            inliers=inliers, inlier_count=item.inliers))
+            inliers=inliers, inlier_count=item.inliers, track_id=item.track_id,
+            fused_coefficients=None if item.fused_coefficients is None else np.asarray(item.fused_coefficients)))
     stamp = result.stamp_ns if stamp_ns is None else stamp_ns
     return EstimatedFrame(int(stamp), tuple(detections), float(result.process_ms))
 
@@ -220,7 +237,10 @@ def inlier_precision_recall(estimated_inliers, true_inliers) -> tuple[float, flo
 
 @dataclass
 class DetectionRecord:
-    """One row of the report (one truth detection)."""
+    """One row of the report (one truth detection). Streams: ``truth_track_id`` (the object's
+    persistent id), ``track_id`` (the estimator's track), ``background_certificate`` ('certified'
+    or 'uncertified' when a certificate of this frame and track came on ~/certified, else ''),
+    ``fused_shape_error`` (the shape error of the track's fused shape)."""
 
     frame: int
     stamp_ns: int
@@ -241,11 +261,21 @@ class DetectionRecord:
     relative_gap: float = float('nan')
     solve_ms: float = float('nan')
     latency_ms: float = float('nan')
+    truth_track_id: int | None = None
+    track_id: str = ''
+    background_certificate: str = ''
+    fused_shape_error: float = float('nan')
+
+
+def _truncated(coefficients, truth: TruthDetection) -> np.ndarray:
+    """The first K coefficients (the node pads rows of models with fewer shapes with 0)."""
+    return np.asarray(coefficients, dtype=float)[:len(truth.coefficients)]
 
 
 def evaluate_detection(truth: TruthDetection, estimate: EstimatedDetection | None, shapes,
                        record: DetectionRecord) -> DetectionRecord:
     """Fill ``record`` with the metrics of one estimate against its truth."""
+    record.truth_track_id = truth.track_id
     if truth.inliers is not None:
         record.inliers_true = float(np.count_nonzero(truth.inliers))
     if estimate is None:
@@ -253,6 +283,10 @@ def evaluate_detection(truth: TruthDetection, estimate: EstimatedDetection | Non
         return record
     record.solve_ms = estimate.solve_ms
     record.message = estimate.message
+    record.track_id = estimate.track_id
+    if estimate.fused_coefficients is not None and len(estimate.fused_coefficients) and shapes is not None:
+        record.fused_shape_error = shape_error(_truncated(estimate.fused_coefficients, truth), truth.coefficients,
+                                               shapes)
     if estimate.failed or estimate.rotation is None or not np.all(np.isfinite(estimate.rotation)):
         record.status = 'failed'
         return record
@@ -265,8 +299,7 @@ def evaluate_detection(truth: TruthDetection, estimate: EstimatedDetection | Non
         elif not estimate.metric and truth.translation_px is not None:
             record.translation_error_px = float(np.linalg.norm(estimate.position[:2] - truth.translation_px))
     if estimate.coefficients is not None:
-        count = len(truth.coefficients)
-        coefficients = np.asarray(estimate.coefficients, dtype=float)[:count]
+        coefficients = _truncated(estimate.coefficients, truth)
         record.coefficient_error = coefficient_error(coefficients, truth.coefficients)
         if shapes is not None:
             record.shape_error = shape_error(coefficients, truth.coefficients, shapes)
@@ -366,6 +399,8 @@ class Evaluation:
     inputs_seen: int | None = None  # input messages in the evaluated bag (None: not known)
     info: dict = field(default_factory=dict)   # where the data came from, the settings
     frame_latency_ms: list = field(default_factory=list)
+    undetected: dict = field(default_factory=dict)   # streams: truth track id -> frames on the road undetected
+    certificates: dict | None = None   # ~/certified: {'received', 'matched'} (None: not recorded)
 
     def summary_of(self, records: Sequence[DetectionRecord]) -> dict:
         counts = {status: sum(r.status == status for r in records) for status in STATUSES}
@@ -374,6 +409,9 @@ class Evaluation:
                    'estimated_detections': estimated,
                    'certified_rate': _rate(counts['certified'], estimated),
                    'certified_rate_of_all': _rate(counts['certified'], len(records))}
+        if self.certificates is not None:
+            summary['background_certified_detections'] = sum(r.background_certificate == 'certified'
+                                                             for r in records)
         for metric in ERROR_METRICS + ('inlier_precision', 'inlier_recall', 'relative_gap'):
             summary[metric] = statistics(getattr(r, metric) for r in records)
         summary['solve_ms'] = percentiles(r.solve_ms for r in records)
@@ -387,7 +425,7 @@ class Evaluation:
     def summary(self) -> dict:
         overall = self.summary_of(self.records)
         overall['latency_ms'] = percentiles(self.frame_latency_ms)
-        return {
+        summary = {
             'frames': {'expected': self.frames_expected, 'estimated': self.frames_estimated,
                        'missing': len(self.missing_frames), 'missing_frame_numbers': list(self.missing_frames),
                        'dropped_by_node': self.dropped_frames, 'inputs_seen': self.inputs_seen,
@@ -397,38 +435,183 @@ class Evaluation:
                                 for rate in self.outlier_rates},
             'info': self.info,
         }
+        tracks = track_report(self)
+        if tracks is not None:
+            summary['tracks'] = tracks
+        return summary
+
+
+def _entry_for(truth: TruthDetection, position: int | None, detections: Sequence[EstimatedDetection],
+               by_index: Mapping) -> EstimatedDetection | None:
+    """The entry of one frame's output for a truth detection: the entry with its index; else,
+    when ``position`` is given and no entry has that index (outputs without indices), the entry
+    at the truth detection's position (the node keeps the input order)."""
+    found = by_index.get(truth.index)
+    if found is None and position is not None and position < len(detections) and truth.index not in by_index:
+        found = detections[position]
+    return found
 
 
 def evaluate(truth_frames: Sequence[TruthFrame], estimated_frames: Sequence[EstimatedFrame],
              shapes_by_category: Mapping, tolerance_ns: int = 0, dropped_frames: int | None = None,
-             inputs_seen: int | None = None, info: Mapping | None = None) -> Evaluation:
+             inputs_seen: int | None = None, info: Mapping | None = None,
+             certificate_frames: Sequence[EstimatedFrame] | None = None) -> Evaluation:
     """Match (see the module docstring), compute every metric, keep every truth detection.
 
     ``shapes_by_category``: {category: (K, N, 3)} for the shape error (a category without
-    shapes gets no shape error).
+    shapes gets no shape error). ``certificate_frames``: what came on ~/certified (None: not
+    recorded); an entry belongs to the truth detection whose frame's estimate has its stamp
+    (the truth's stamp when the frame has no estimate) and whose index it has, if its track id
+    is the one the estimate of that detection carries.
     """
     pairs, unmatched = match_frames(truth_frames, estimated_frames, tolerance_ns)
-    records, missing, latencies = [], [], []
+    proofs = {}
+    for frame in certificate_frames or ():
+        proofs.setdefault(frame.stamp_ns, []).extend(frame.detections)
+    records, missing, latencies, undetected = [], [], [], {}
+    matched_proofs = 0
     for truth, estimate in pairs:
         if estimate is None:
             missing.append(truth.frame)
         else:
             latencies.append(estimate.latency_ms)
-        by_index = {} if estimate is None else {e.index: e for e in estimate.detections}
+        for car in truth.undetected or ():
+            undetected[car] = undetected.get(car, 0) + 1
         ordered = [] if estimate is None else list(estimate.detections)
+        by_index = {e.index: e for e in ordered}
+        frame_proofs = proofs.get(truth.stamp_ns if estimate is None else estimate.stamp_ns, [])
+        proofs_by_index = {}
+        for proof in frame_proofs:       # one certified entry of a detection is enough
+            if proof.index not in proofs_by_index or proof.certified:
+                proofs_by_index[proof.index] = proof
         for position, detection in enumerate(truth.detections):
-            found = by_index.get(detection.index)
-            if found is None and position < len(ordered) and detection.index not in by_index:
-                found = ordered[position]
+            found = _entry_for(detection, position, ordered, by_index)
             record = DetectionRecord(frame=truth.frame, stamp_ns=truth.stamp_ns, outlier_rate=truth.outlier_rate,
                                      detection=detection.index, category=detection.category, status='missing',
                                      latency_ms=estimate.latency_ms if estimate is not None else float('nan'))
             shapes = shapes_by_category.get(detection.category)
             records.append(evaluate_detection(detection, found, shapes, record))
+            proof = _entry_for(detection, None, frame_proofs, proofs_by_index)
+            if proof is not None and (found is None or proof.track_id == found.track_id):
+                record.background_certificate = 'certified' if proof.certified else 'uncertified'
+                matched_proofs += sum(p.index == detection.index for p in frame_proofs)
+    certificates = (None if certificate_frames is None else
+                    {'received': sum(len(f.detections) for f in certificate_frames), 'matched': matched_proofs})
     return Evaluation(records=records, frames_expected=len(truth_frames),
                       frames_estimated=len(truth_frames) - len(missing), missing_frames=missing,
                       unmatched_estimates=len(unmatched), dropped_frames=dropped_frames,
-                      inputs_seen=inputs_seen, info=dict(info or {}), frame_latency_ms=latencies)
+                      inputs_seen=inputs_seen, info=dict(info or {}), frame_latency_ms=latencies,
+                      undetected=undetected, certificates=certificates)
+
+
+# ---------------------------------------------------------------------------- per track (streams)
+CATASTROPHIC_DEG = 30.0          # a rotation error above this is a gross failure
+FUSED_AFTER_S = (1.0, 5.0)       # the fused shape is judged this long after a car's first detection
+
+
+def is_certified(record: DetectionRecord) -> bool:
+    """The frame is certified: its estimate on ~/estimates, or a certificate on ~/certified."""
+    return record.status == 'certified' or record.background_certificate == 'certified'
+
+
+def _largest(values):
+    values = [v for v in values if v is not None]
+    return max(values) if values else None
+
+
+def _median(values):
+    array = _finite(values)
+    return float(np.median(array)) if array.size else None
+
+
+def fused_after(records: Sequence[DetectionRecord], after_s: float) -> dict:
+    """One car's fused shape ``after_s`` seconds after its first detection (``records``: its
+    detections in stamp order): the fused shape error of its first detection that old with a
+    fused shape, against the median single-frame shape error of its detections up to then."""
+    if not records:
+        return {'at_s': None, 'fused_shape_error': None, 'single_shape_error': None, 'ratio': None}
+    first = records[0].stamp_ns
+    chosen = next((r for r in records if r.stamp_ns - first >= after_s * 1e9 - 1e3
+                   and math.isfinite(r.fused_shape_error)), None)
+    if chosen is None:
+        return {'at_s': None, 'fused_shape_error': None, 'single_shape_error': None, 'ratio': None}
+    single = _median(r.shape_error for r in records if r.stamp_ns <= chosen.stamp_ns)
+    return {'at_s': (chosen.stamp_ns - first) / 1e9, 'fused_shape_error': chosen.fused_shape_error,
+            'single_shape_error': single,
+            'ratio': chosen.fused_shape_error / single if single else None}
+
+
+def car_report(car: int, records: Sequence[DetectionRecord], undetected: int = 0, origin_ns: int = 0) -> dict:
+    """The per-track figures of one true car from its detections' records (any order)."""
+    from .tracking import identity_switches
+    records = sorted(records, key=lambda r: r.stamp_ns)
+    estimated = [r for r in records if r.status in ('certified', 'uncertified')]
+    certified = [r.stamp_ns for r in records if is_certified(r)]
+    identity = identity_switches([(r.stamp_ns, car, r.track_id or None) for r in records])
+    rotation = [r.rotation_error_deg for r in estimated]
+    first = records[0].stamp_ns if records else None
+    return {
+        'car': car, 'category': records[0].category if records else None,
+        'first_detection_s': None if first is None else (first - origin_ns) / 1e9,
+        'last_detection_s': None if first is None else (records[-1].stamp_ns - origin_ns) / 1e9,
+        'frames_on_road': len(records) + undetected, 'frames_detected': len(records),
+        'frames_estimated': len(estimated), 'frames_certified': len(certified),
+        'frames_certified_by_estimate': sum(r.status == 'certified' for r in records),
+        'frames_certified_in_background': sum(r.background_certificate == 'certified' for r in records),
+        'certified_share': _rate(len(certified), len(records)),
+        'first_certificate_after_s': (certified[0] - first) / 1e9 if certified else None,
+        'largest_certified_gap_s': float(np.max(np.diff(certified))) / 1e9 if len(certified) > 1 else None,
+        'since_last_certificate_s': (records[-1].stamp_ns - certified[-1]) / 1e9 if certified else None,
+        'rotation_error_deg': statistics(rotation),
+        'rotation_errors_over_30_deg': int(np.count_nonzero(_finite(rotation) > CATASTROPHIC_DEG)),
+        'track_ids': identity['tracks_per_object'].get(car, []), 'identity_switches': identity['switches'],
+        'shape_error': statistics(r.shape_error for r in estimated),
+        'fused': {f'{after:g}s': fused_after(records, after) for after in FUSED_AFTER_S},
+    }
+
+
+def track_report(evaluation: Evaluation) -> dict | None:
+    """Per true car (truth detections with a track id: a stream) and in total, or None when the
+    truth has no track ids. See :func:`car_report`; identity switches and merges (output track
+    ids given to more than one car) from shape_estimator.tracking.identity_switches."""
+    from .tracking import identity_switches
+    tracked = [r for r in evaluation.records if r.truth_track_id is not None]
+    if not tracked and not evaluation.undetected:
+        return None
+    origin = min((r.stamp_ns for r in evaluation.records), default=0)
+    by_car = {}
+    for record in tracked:
+        by_car.setdefault(record.truth_track_id, []).append(record)
+    cars = [car_report(car, by_car.get(car, []), evaluation.undetected.get(car, 0), origin)
+            for car in sorted(set(by_car) | set(evaluation.undetected))]
+    identity = identity_switches([(r.stamp_ns, r.truth_track_id, r.track_id or None) for r in tracked])
+    detected = sum(c['frames_detected'] for c in cars)
+    certified = sum(c['frames_certified'] for c in cars)
+    rotation = [r.rotation_error_deg for r in tracked if r.status in ('certified', 'uncertified')]
+    fused = {}
+    for key in (f'{after:g}s' for after in FUSED_AFTER_S):
+        judged = [c['fused'][key] for c in cars if c['fused'][key]['fused_shape_error'] is not None]
+        fused_median = _median(f['fused_shape_error'] for f in judged)
+        single_median = _median(f['single_shape_error'] for f in judged)
+        fused[key] = {'cars': len(judged), 'fused_shape_error_median': fused_median,
+                      'single_shape_error_median': single_median,
+                      'ratio': fused_median / single_median if fused_median is not None and single_median else None}
+    totals = {
+        'cars': len(cars), 'cars_detected': sum(c['frames_detected'] > 0 for c in cars),
+        'cars_certified': sum(c['frames_certified'] > 0 for c in cars),
+        **{name: sum(c[name] for c in cars) for name in
+           ('frames_on_road', 'frames_detected', 'frames_estimated', 'frames_certified',
+            'frames_certified_by_estimate', 'frames_certified_in_background', 'rotation_errors_over_30_deg',
+            'identity_switches')},
+        'certified_share': _rate(certified, detected),
+        'largest_certified_gap_s': _largest(c['largest_certified_gap_s'] for c in cars),
+        'first_certificate_after_s_max': _largest(c['first_certificate_after_s'] for c in cars),
+        'rotation_error_deg': statistics(rotation),
+        'merges': identity['merges'],
+        'fused': fused,
+        'certificates': evaluation.certificates,
+    }
+    return {'cars': cars, 'totals': totals}
 
 
 # ---------------------------------------------------------------------------- report
@@ -460,9 +643,12 @@ def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = Non
                                     if translation_m['count'] else '')
                  + (f'; image translation error median {_format(translation_px["median"])} px'
                     if translation_px['count'] else '') + '.')
+    background = ('' if evaluation.certificates is None else
+                  f'; {overall["background_certified_detections"]} detections certified on ~/certified '
+                  f'({evaluation.certificates["received"]} certificates received)')
     lines.append(f'- **Certified**: {overall["certified_detections"]} of {overall["estimated_detections"]} '
-                 f'estimates ({_percent(overall["certified_rate"])}); {overall["failed_detections"]} failed, '
-                 f'{overall["missing_detections"]} missing.')
+                 f'estimates ({_percent(overall["certified_rate"])}){background}; {overall["failed_detections"]} '
+                 f'failed, {overall["missing_detections"]} missing.')
     lines.append(f'- **Speed**: latency per frame p50 {_format(latency["p50"])} ms, p90 {_format(latency["p90"])} ms, '
                  f'p99 {_format(latency["p99"])} ms; solver time p50 {_format(solve["p50"])} ms.')
     dropped = frames['dropped_by_node']
@@ -484,11 +670,89 @@ def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = Non
                      f'{_format(part[position_key]["median"])} | '
                      f'{_format(part["inlier_precision"]["mean"])} | {_format(part["inlier_recall"]["mean"])} | '
                      f'{_format(part["latency_ms"]["p50"])} |')
+    if 'tracks' in summary:
+        lines += [''] + track_lines(summary['tracks'])
     if report_dir is not None:
         lines += ['', f'Report: {Path(report_dir) / "report.md"} (JSON: report.json, per detection: detections.csv'
+                      + (', per car: tracks.csv' if 'tracks' in summary else '')
                       + ('; plots: errors_by_outlier_rate.png, latency_histogram.png, certified_rate.png)'
                          if plots else ')')]
     return '\n'.join(lines) + '\n'
+
+
+def _seconds(value) -> str:
+    return 'never' if value is None else f'{value:.1f}'
+
+
+def _fused_cell(fused: Mapping) -> str:
+    if fused['fused_shape_error'] is None:
+        return 'n/a'
+    return f'{_format(fused["fused_shape_error"])} ({_format(fused["single_shape_error"])})'
+
+
+def track_lines(tracks: Mapping) -> list:
+    """The per-track part of the Markdown summary: a paragraph of totals and a row per car."""
+    totals, cars = tracks['totals'], tracks['cars']
+    fused = '; '.join(f'after {key[:-1]} s {_format(f["fused_shape_error_median"])} against '
+                      f'{_format(f["single_shape_error_median"])} single-frame (ratio {_format(f["ratio"], 2)}, '
+                      f'{f["cars"]} cars)' for key, f in totals['fused'].items() if f['cars'])
+    certificates = totals['certificates']
+    lines = ['## Per track', '',
+             f'- **Cars**: {totals["cars"]} on the road in {totals["frames_on_road"]} car-frames, detected in '
+             f'{totals["frames_detected"]}, estimated in {totals["frames_estimated"]}; output track ids per car '
+             f'and identity switches in the table ({totals["identity_switches"]} switches, '
+             f'{totals["merges"]} track ids given to more than one car).',
+             f'- **Certified frames**: {totals["frames_certified"]} of {totals["frames_detected"]} detected '
+             f'({_percent(totals["certified_share"])}; {totals["frames_certified_by_estimate"]} by the estimate, '
+             f'{totals["frames_certified_in_background"]} on ~/certified'
+             + ('' if certificates is None else f', which received {certificates["received"]} certificates, '
+                f'{certificates["matched"]} of a detected car')
+             + f'); {totals["cars_certified"]} of {totals["cars"]} cars certified at least once; largest gap '
+             f'between two certified frames of a car {_seconds(totals["largest_certified_gap_s"])} s; first '
+             f'certificate at most {_seconds(totals["first_certificate_after_s_max"])} s after a certified car\'s '
+             'first detection.',
+             f'- **Rotation**: error median {_format(totals["rotation_error_deg"]["median"])}°, max '
+             f'{_format(totals["rotation_error_deg"]["max"])}°; {totals["rotation_errors_over_30_deg"]} estimates '
+             f'off by more than {CATASTROPHIC_DEG:g}°.',
+             f'- **Fused shape** (shape error, model units; medians over the cars seen that long): '
+             + (fused or 'no car was seen for 1 s with a fused shape') + '.',
+             '',
+             '| car | track ids | switches | on road | detected | estimated | certified | share | '
+             'first cert. (s) | largest gap (s) | rot. err. median / max (°) | > 30° | shape err. median | '
+             + ' | '.join(f'fused {key[:-1]} s (single)' for key in totals['fused']) + ' |',
+             '|' + '---:|' * (13 + len(totals['fused']))]
+    for car in cars:
+        rotation = car['rotation_error_deg']
+        lines.append(f'| {car["car"]} | {", ".join(car["track_ids"]) or "none"} | {car["identity_switches"]} | '
+                     f'{car["frames_on_road"]} | {car["frames_detected"]} | {car["frames_estimated"]} | '
+                     f'{car["frames_certified"]} | {_percent(car["certified_share"])} | '
+                     f'{_seconds(car["first_certificate_after_s"])} | '
+                     f'{"n/a" if car["largest_certified_gap_s"] is None else _seconds(car["largest_certified_gap_s"])} | '
+                     f'{_format(rotation["median"])} / {_format(rotation["max"])} | '
+                     f'{car["rotation_errors_over_30_deg"]} | {_format(car["shape_error"]["median"])} | '
+                     + ' | '.join(_fused_cell(f) for f in car['fused'].values()) + ' |')
+    return lines
+
+
+TRACK_COLUMNS = ('car', 'category', 'track_ids', 'identity_switches', 'first_detection_s', 'last_detection_s',
+                 'frames_on_road', 'frames_detected', 'frames_estimated', 'frames_certified',
+                 'frames_certified_by_estimate', 'frames_certified_in_background', 'certified_share',
+                 'first_certificate_after_s', 'largest_certified_gap_s', 'since_last_certificate_s',
+                 'rotation_error_median_deg', 'rotation_error_max_deg', 'rotation_errors_over_30_deg',
+                 'shape_error_median')
+
+
+def track_row(car: Mapping) -> dict:
+    """One row of tracks.csv (lists joined by ';')."""
+    row = {name: car[name] for name in TRACK_COLUMNS if name in car}
+    row['track_ids'] = ';'.join(car['track_ids'])
+    row['rotation_error_median_deg'] = car['rotation_error_deg']['median']
+    row['rotation_error_max_deg'] = car['rotation_error_deg']['max']
+    row['shape_error_median'] = car['shape_error']['median']
+    for key, fused in car['fused'].items():
+        row[f'fused_shape_error_{key}'] = fused['fused_shape_error']
+        row[f'single_shape_error_{key}'] = fused['single_shape_error']
+    return row
 
 
 def _json_ready(value):
@@ -511,17 +775,27 @@ def write_report(evaluation: Evaluation, directory, plots: bool = True) -> dict:
     written = {'markdown': directory / 'report.md', 'json': directory / 'report.json',
                'csv': directory / 'detections.csv'}
     written['markdown'].write_text(markdown_summary(evaluation))
-    written['json'].write_text(json.dumps(_json_ready(evaluation.summary()), indent=2) + '\n')
-    names = list(DetectionRecord.__dataclass_fields__)
-    with open(written['csv'], 'w', newline='') as stream:
-        writer = csv.DictWriter(stream, fieldnames=names)
-        writer.writeheader()
-        for record in evaluation.records:
-            row = asdict(record)
-            writer.writerow({k: ('' if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()})
+    summary = evaluation.summary()
+    written['json'].write_text(json.dumps(_json_ready(summary), indent=2) + '\n')
+    _write_csv(written['csv'], [asdict(record) for record in evaluation.records],
+               list(DetectionRecord.__dataclass_fields__))
+    if 'tracks' in summary:
+        written['tracks_csv'] = directory / 'tracks.csv'
+        rows = [track_row(car) for car in summary['tracks']['cars']]
+        _write_csv(written['tracks_csv'], rows, list(rows[0]) if rows else list(TRACK_COLUMNS))
     if plots:
         written.update(write_plots(evaluation, directory))
     return written
+
+
+def _write_csv(path: Path, rows: Sequence[Mapping], names: Sequence[str]) -> None:
+    """Rows as CSV, non-finite numbers and None as empty cells."""
+    with open(path, 'w', newline='') as stream:
+        writer = csv.DictWriter(stream, fieldnames=names)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ('' if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
+                             for k, v in row.items()})
 
 
 def write_plots(evaluation: Evaluation, directory) -> dict:

@@ -3,6 +3,7 @@ bag against solving the same scenes directly, and evaluation of recorded node ou
 gaps (missing frames, failed detections), all without DDS."""
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from shape_estimator.cli import bag as bag_cli
 from shape_estimator.cli import evaluate as evaluate_cli
 from shape_estimator.detections import Detection, Frame
 from shape_estimator.evaluation import (EstimatedDetection, EstimatedFrame, TruthDetection, TruthFrame, evaluate,
-                                        inlier_precision_recall, match_frames, shape_error)
+                                        inlier_precision_recall, match_frames, shape_error, write_report)
 from shape_estimator.pipeline import DetectionResult, EstimationPipeline, FrameResult, PipelineConfig
 from shape_estimator.rotations import exp_so3
 from shape_estimator.perspective import CameraShapeSharp
@@ -289,3 +290,223 @@ def test_recorded_poses_pair_with_their_statuses_after_a_rejected_detection(work
     for row, error in zip(rows[1::2], expected):
         assert number(row['rotation_error_deg']) == pytest.approx(error, abs=1e-6)
         assert error < 2.0                                  # the pose of detection 1, not a stray one
+
+
+# ---------------------------------------------------------------------------- per track (streams)
+# A small stream at 2 Hz, written down by hand: car 7 (detection id 0) in frames 0-11 but
+# undetected in frame 3; car 9 (id 1) in frames 2-7, on the road but undetected in frame 8. The
+# node never answered frame 4 and rejected car 9 in frame 6. Car 7's track is 'a', then 'b' from
+# frame 6 (an identity switch); car 9's is 'c', but 'a' in frame 7 (a switch, and 'a' is given to
+# two cars). Car 7 is certified by its estimates of frames 1 and 2 and by a certificate on
+# ~/certified of frame 9 (track 'b'); a certificate of frame 5 naming track 'x' is not its track's,
+# car 9's certificate of frame 5 failed, and one names no frame.
+TRACK_PERIOD_NS = 500_000_000
+TRACK_START_NS = 1_000_000_000
+CAR_7_FRAMES = [k for k in range(12) if k != 3]
+CAR_9_FRAMES = list(range(2, 8))
+MISSING_FRAME, FAILED_FRAME_9 = 4, 6
+
+
+def lifted_shapes():
+    """Two shapes, the second the first lifted by 1 m: the shape error of c against c* is then
+    |c_1 / sum c - c*_1 / sum c*| (every keypoint moves by that height)."""
+    shapes = np.zeros((2, 4, 3))
+    shapes[0, :, 0] = [0.0, 1.0, 2.0, 3.0]
+    shapes[1] = shapes[0]
+    shapes[1, :, 2] = 1.0
+    return shapes
+
+
+def car_7_rotation_error(k):
+    return 40.0 if k == 10 else float(k)
+
+
+def car_7_single(k):
+    return 0.1 + 0.02 * k         # its own coefficient weight of shape 1; the truth's is 0
+
+
+def car_7_fused(k):
+    return 0.2 / (1 + k)
+
+
+def track_scenario():
+    """(truth frames, estimated frames, certificate frames) of the stream above."""
+    def stamp(k):
+        return TRACK_START_NS + k * TRACK_PERIOD_NS
+
+    def about_z(degrees):
+        return exp_so3([0.0, 0.0, np.radians(degrees)])
+
+    truths, estimates = [], []
+    for k in range(12):
+        detections, entries = [], []
+        if k in CAR_7_FRAMES:
+            detections.append(TruthDetection(0, 'box', np.eye(3), np.array([1.0, 0.0]), track_id=7))
+            entries.append(EstimatedDetection(0, failed=False, certified=k in (1, 2), rotation=about_z(car_7_rotation_error(k)),
+                                              coefficients=np.array([1 - car_7_single(k), car_7_single(k)]),
+                                              track_id='a' if k < 6 else 'b',
+                                              fused_coefficients=np.array([1 - car_7_fused(k), car_7_fused(k)])))
+        if k in CAR_9_FRAMES:
+            detections.append(TruthDetection(1, 'box', np.eye(3), np.array([0.5, 0.5]), track_id=9))
+            track = 'a' if k == 7 else 'c'
+            entries.append(EstimatedDetection(1, failed=True, message='keypoints: too few', track_id=track)
+                           if k == FAILED_FRAME_9 else
+                           EstimatedDetection(1, failed=False, rotation=about_z(2.0), coefficients=np.array([0.4, 0.6]),
+                                              track_id=track))
+        undetected = (7,) if k == 3 else (9,) if k == 8 else ()
+        truths.append(TruthFrame(stamp(k), k, 0.2, tuple(detections), {'box': 'box.yaml'}, undetected))
+        if k != MISSING_FRAME:
+            estimates.append(EstimatedFrame(stamp(k), tuple(entries), 10.0))
+    certificates = [
+        EstimatedFrame(stamp(9), (EstimatedDetection(0, failed=False, certified=True, rotation=np.eye(3),
+                                                     coefficients=np.array([0.9, 0.1]), track_id='b'),)),
+        EstimatedFrame(stamp(5), (EstimatedDetection(0, failed=False, certified=True, rotation=np.eye(3),
+                                                     coefficients=np.array([0.9, 0.1]), track_id='x'),)),
+        EstimatedFrame(stamp(5), (EstimatedDetection(1, failed=False, certified=False, rotation=np.eye(3),
+                                                     coefficients=np.array([0.5, 0.5]), track_id='c'),)),
+        EstimatedFrame(stamp(40), (EstimatedDetection(0, failed=False, certified=True, rotation=np.eye(3),
+                                                      coefficients=np.array([0.9, 0.1]), track_id='b'),)),
+    ]
+    return truths, estimates, certificates
+
+
+def expected_tracks():
+    """The per-track figures of track_scenario, from its description (not from the code)."""
+    t = TRACK_PERIOD_NS / 1e9
+    estimated_7 = [k for k in CAR_7_FRAMES if k != MISSING_FRAME]
+    estimated_9 = [k for k in CAR_9_FRAMES if k not in (MISSING_FRAME, FAILED_FRAME_9)]
+    rotation_7 = [car_7_rotation_error(k) for k in estimated_7]
+    certified_7 = [1, 2, 9]
+    # Fused shape 1 s after car 7's first detection (frame 0): frame 2; 5 s: frame 10. Its
+    # single-frame errors up to then: its estimates up to that frame.
+    fused = {}
+    for key, frame in (('1s', 2), ('5s', 10)):
+        single = float(np.median([car_7_single(k) for k in estimated_7 if k <= frame]))
+        fused[key] = {'at_s': frame * t, 'fused_shape_error': car_7_fused(frame), 'single_shape_error': single,
+                      'ratio': car_7_fused(frame) / single}
+    car_7 = {'car': 7, 'frames_on_road': 12, 'frames_detected': 11, 'frames_estimated': len(estimated_7),
+             'frames_certified': 3, 'frames_certified_by_estimate': 2, 'frames_certified_in_background': 1,
+             'certified_share': 3 / 11, 'first_certificate_after_s': (certified_7[0] - 0) * t,
+             'largest_certified_gap_s': (9 - 2) * t, 'since_last_certificate_s': (11 - 9) * t,
+             'first_detection_s': 0.0, 'last_detection_s': 11 * t,
+             'rotation_median': float(np.median(rotation_7)), 'rotation_max': 40.0, 'over_30': 1,
+             'track_ids': ['a', 'b'], 'identity_switches': 1,
+             'shape_median': float(np.median([car_7_single(k) for k in estimated_7])), 'fused': fused}
+    car_9 = {'car': 9, 'frames_on_road': 7, 'frames_detected': 6, 'frames_estimated': len(estimated_9),
+             'frames_certified': 0, 'frames_certified_by_estimate': 0, 'frames_certified_in_background': 0,
+             'certified_share': 0.0, 'first_certificate_after_s': None, 'largest_certified_gap_s': None,
+             'since_last_certificate_s': None, 'first_detection_s': 2 * t, 'last_detection_s': 7 * t,
+             'rotation_median': 2.0, 'rotation_max': 2.0, 'over_30': 0, 'track_ids': ['c', 'a'],
+             'identity_switches': 1, 'shape_median': 0.1, 'fused': None}
+    totals = {'cars': 2, 'cars_certified': 1, 'frames_on_road': 19, 'frames_detected': 17,
+              'frames_estimated': len(estimated_7) + len(estimated_9), 'frames_certified': 3,
+              'certified_share': 3 / 17, 'largest_certified_gap_s': 7 * t, 'first_certificate_after_s_max': t,
+              'rotation_errors_over_30_deg': 1, 'identity_switches': 2, 'merges': 1,
+              'certificates': {'received': 4, 'matched': 2}}
+    return [car_7, car_9], totals
+
+
+def assert_tracks_as_expected(tracks):
+    cars, totals = expected_tracks()
+    assert [c['car'] for c in tracks['cars']] == [7, 9]
+    for got, want in zip(tracks['cars'], cars):
+        for name in ('frames_on_road', 'frames_detected', 'frames_estimated', 'frames_certified',
+                     'frames_certified_by_estimate', 'frames_certified_in_background', 'track_ids',
+                     'identity_switches'):
+            assert got[name] == want[name], (want['car'], name)
+        for name in ('certified_share', 'first_certificate_after_s', 'largest_certified_gap_s',
+                     'since_last_certificate_s', 'first_detection_s', 'last_detection_s'):
+            assert got[name] == (None if want[name] is None else pytest.approx(want[name])), (want['car'], name)
+        assert got['rotation_error_deg']['median'] == pytest.approx(want['rotation_median'])
+        assert got['rotation_error_deg']['max'] == pytest.approx(want['rotation_max'])
+        assert got['rotation_errors_over_30_deg'] == want['over_30']
+        assert got['shape_error']['median'] == pytest.approx(want['shape_median'])
+        for key in ('1s', '5s'):
+            if want['fused'] is None:
+                assert got['fused'][key]['fused_shape_error'] is None
+            else:
+                assert got['fused'][key] == pytest.approx(want['fused'][key]), key
+    got = tracks['totals']
+    for name, value in totals.items():
+        assert got[name] == pytest.approx(value), name
+    fused_1s = expected_tracks()[0][0]['fused']['1s']
+    assert got['fused']['1s']['cars'] == 1
+    assert got['fused']['1s']['ratio'] == pytest.approx(fused_1s['fused_shape_error'] / fused_1s['single_shape_error'])
+
+
+def test_per_track_figures_against_the_stream_written_by_hand(tmp_path):
+    truths, estimates, certificates = track_scenario()
+    evaluation = evaluate(truths, estimates, {'box': lifted_shapes()}, certificate_frames=certificates)
+    summary = evaluation.summary()
+    assert_tracks_as_expected(summary['tracks'])
+    # The per-frame report is unchanged by the tracks: 17 detections, 1 missing frame.
+    assert summary['frames']['missing_frame_numbers'] == [MISSING_FRAME]
+    assert summary['overall']['detections'] == 17 and summary['overall']['certified_detections'] == 2
+    assert summary['overall']['background_certified_detections'] == 1
+    written = write_report(evaluation, tmp_path, plots=False)
+    with open(written['tracks_csv']) as stream:
+        rows = list(csv.DictReader(stream))
+    assert [r['car'] for r in rows] == ['7', '9'] and rows[0]['track_ids'] == 'a;b'
+    assert number(rows[0]['largest_certified_gap_s']) == pytest.approx(3.5) and rows[1]['largest_certified_gap_s'] == ''
+    detections = rows_of(tmp_path)
+    assert {r['truth_track_id'] for r in detections} == {'7', '9'}
+    assert [r['background_certificate'] for r in detections if r['frame'] == '9' and r['truth_track_id'] == '7'] \
+        == ['certified']
+    markdown = written['markdown'].read_text()
+    assert '## Per track' in markdown and '| 7 | a, b | 1 | 12 | 11 | 10 | 3 | 27 % |' in markdown
+    assert '| 9 | c, a | 1 | 7 | 6 | 4 | 0 | 0 % | never | n/a |' in markdown
+    # Independent views (no track ids in the truth): no per-track report.
+    plain = [TruthFrame(f.stamp_ns, f.frame, f.outlier_rate, tuple(replace(d, track_id=None) for d in f.detections))
+             for f in truths]
+    assert 'tracks' not in evaluate(plain, estimates, {'box': lifted_shapes()}).summary()
+
+
+def test_shape_eval_reads_track_ids_fused_shapes_and_the_certified_topic(tmp_path):
+    """The same stream as bags: the truth as shape-bag synth writes it, the node's typed
+    ~/estimates and ~/certified as it publishes them; shape-eval gives the same figures."""
+    from geometry_msgs.msg import Pose
+    from scipy.spatial.transform import Rotation
+    from shape_estimator_msgs.msg import ShapeCertificate, ShapeEstimate, ShapeEstimateArray
+    from std_msgs.msg import Header, String
+
+    from msg_adapters.keypoints import ns_to_stamp
+    from shape_estimator.models import BasisModel, save_model
+    model_file = tmp_path / 'lifted.yaml'
+    save_model(BasisModel('box', 'm', tuple(f'k{i}' for i in range(4)), lifted_shapes()), model_file)
+    truths, estimates, certificates = track_scenario()
+
+    def typed(frame):
+        entries = []
+        for d in frame.detections:
+            entry = ShapeEstimate(index=d.index, track_id=d.track_id, category='box', level=2 if d.failed else 0,
+                                  message=d.message, coefficient_convention='normalized')
+            entry.certificate = ShapeCertificate(certified=d.certified)
+            if d.failed:
+                entry.pose = Pose()
+                entry.pose.orientation.w = 1.0
+            else:
+                x, y, z, w = Rotation.from_matrix(d.rotation).as_quat()
+                entry.pose.orientation.x, entry.pose.orientation.y, entry.pose.orientation.z = x, y, z
+                entry.pose.orientation.w = w
+                entry.coefficients = [float(c) for c in d.coefficients]
+                if d.fused_coefficients is not None:
+                    entry.fused_coefficients = [float(c) for c in d.fused_coefficients]
+            entries.append(entry)
+        return ShapeEstimateArray(header=Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id='camera'), estimates=entries)
+
+    bag = tmp_path / 'recorded'
+    with BagWriter(bag) as writer:
+        writer.add_topic('/ground_truth/scenes', 'std_msgs/msg/String')
+        writer.add_topic(f'{NODE}/estimates', 'shape_estimator_msgs/msg/ShapeEstimateArray')
+        writer.add_topic(f'{NODE}/certified', 'shape_estimator_msgs/msg/ShapeEstimateArray')
+        for truth in truths:
+            writer.write('/ground_truth/scenes', truth.stamp_ns, serialize_message(String(data=json.dumps(truth.to_dict()))))
+        for topic, frames in (('estimates', estimates), ('certified', certificates)):
+            for frame in frames:
+                writer.write(f'{NODE}/{topic}', frame.stamp_ns + 5_000_000, serialize_message(typed(frame)))
+    report = tmp_path / 'report'
+    assert evaluate_cli.main([str(bag), '--model', f'box={model_file}', '--report-dir', str(report), '--quiet',
+                              '--no-plots']) == 0
+    summary = json.loads((report / 'report.json').read_text())
+    assert_tracks_as_expected(summary['tracks'])
+    assert (report / 'tracks.csv').exists()

@@ -330,17 +330,15 @@ def synthesize_stream(output, model_file: str = DEFAULT_MODEL, category: str = '
                                             coefficients=scene.metric_coefficients,
                                             position=scene.position if metric else None,
                                             translation_px=scene.translation, inliers=scene.inliers,
-                                            observed=item.observed))
+                                            observed=item.observed, track_id=int(item.track_id)))
                 results.append(DetectionResult(index=index, category=category, solver='ground_truth',
                                                position=(scene.position if metric
                                                          else np.array([*scene.translation, 0.0])),
                                                quaternion=Rotation.from_matrix(scene.rotation).as_quat(),
                                                coefficients=scene.metric_coefficients, metric=metric))
             truth_data = TruthFrame(stamp_ns=stamp_ns, frame=frame.index, outlier_rate=config.outlier_rate,
-                                    detections=tuple(truth), models={category: model_file}).to_dict()
-            for entry, item in zip(truth_data['detections'], frame.detections):
-                entry['track_id'] = int(item.track_id)
-            truth_data['undetected'] = [int(t) for t in frame.undetected]
+                                    detections=tuple(truth), models={category: model_file},
+                                    undetected=tuple(int(t) for t in frame.undetected)).to_dict()
             truth_data['time_s'] = frame.time_s
             truth_result = FrameResult(stamp_ns, CAMERA_FRAME_ID, results)
             messages = []

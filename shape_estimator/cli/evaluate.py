@@ -48,6 +48,7 @@ HEADERLESS_INPUTS = ('float32_multi_array',)
 TOLERANCE_FRACTION_OF_PERIOD = 0.4
 DIAGNOSTIC_ERROR = 2
 TYPED_TOPIC = 'estimates'          # NODE/estimates: shape_estimator_msgs/ShapeEstimateArray, preferred
+CERTIFIED_TOPIC = 'certified'      # NODE/certified: background certificates, the same type
 
 
 def _deserialize(message):
@@ -242,23 +243,30 @@ def _slot_keys(array) -> set:
     return {kv.key for status in array.status for kv in status.values}
 
 
-def typed_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]:
-    """EstimatedFrames from NODE/estimates (shape_estimator_msgs/ShapeEstimateArray, read with
-    rosbags from the .msg definitions: the generated Python package is not needed)."""
-    from msg_adapters.typed import FRAME_MSGTYPE, estimated_frame_from_message
+def _typed_message(contents: BagContents, message):
+    """A recorded shape_estimator_msgs/ShapeEstimateArray (read with rosbags from the .msg
+    definitions: the generated Python package is not needed)."""
+    from msg_adapters.typed import FRAME_MSGTYPE
 
     from ..bag import deserialize
+    if contents.topics[message.topic] != FRAME_MSGTYPE:
+        raise BagError(f'{message.topic}: type {contents.topics[message.topic]}, expected {FRAME_MSGTYPE}')
+    try:
+        return deserialize(message)
+    except Exception as error:   # rosbags raises several types on a definition mismatch
+        raise BagError(f'{message.topic}: message at {message.timestamp_ns} does not match the '
+                       f'{FRAME_MSGTYPE} definition ({type(error).__name__}: {error})') from None
+
+
+def typed_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict]:
+    """EstimatedFrames from NODE/estimates (shape_estimator_msgs/ShapeEstimateArray)."""
+    from msg_adapters.typed import estimated_frame_from_message
+
     topic = contents.output_topic(TYPED_TOPIC)
-    if contents.topics[topic] != FRAME_MSGTYPE:
-        raise BagError(f'{topic}: type {contents.topics[topic]}, expected {FRAME_MSGTYPE}')
     estimates, inputs, health = [], [], {}
     for message in contents.messages([topic, contents.input_topic, '/diagnostics']):
         if message.topic == topic:
-            try:
-                estimates.append((message.timestamp_ns, deserialize(message)))
-            except Exception as error:   # rosbags raises several types on a definition mismatch
-                raise BagError(f'{topic}: message at {message.timestamp_ns} does not match the '
-                               f'{FRAME_MSGTYPE} definition ({type(error).__name__}: {error})') from None
+            estimates.append((message.timestamp_ns, _typed_message(contents, message)))
         else:
             health = _input_or_health(message, contents, headerless, inputs, health)
     input_received = {} if headerless else {stamp: received for stamp, received in inputs}
@@ -269,6 +277,16 @@ def typed_estimates(contents: BagContents, headerless: bool) -> tuple[list, dict
         latency = (received - sent) / 1e6 if sent is not None else float('nan')
         frames.append(estimated_frame_from_message(array, latency))
     return frames, {'health': health, 'inputs_seen': len(inputs) if contents.input_topic in contents.topics else None}
+
+
+def certificate_frames(contents: BagContents) -> list | None:
+    """The node's background certificates (NODE/certified, the typed message: each with the
+    stamp of the frame it proves and the track id), or None when the bags do not have the topic."""
+    from msg_adapters.typed import estimated_frame_from_message
+    topic = contents.output_topic(CERTIFIED_TOPIC)
+    if topic not in contents.topics:
+        return None
+    return [estimated_frame_from_message(_typed_message(contents, message)) for message in contents.messages([topic])]
 
 
 def _pair_coefficients(poses, coefficients) -> list:
@@ -387,8 +405,10 @@ def evaluate_bags(args, show_progress: bool = True):
         estimates, extra = offline_estimates(contents, args, models, show_progress)
         info = {'mode': 'offline', 'bag': ', '.join(map(str, contents.bags)), 'input_type': input_type, **extra}
         dropped = 0
+        certificates = None
     else:
         estimates, extra = live_estimates(contents, headerless)
+        certificates = certificate_frames(contents)
         health = extra['health']
         dropped = int(health['frames_dropped']) if 'frames_dropped' in health else None
         info = {'mode': 'live', 'bag': ', '.join(map(str, contents.bags)), 'input_type': input_type,
@@ -400,7 +420,8 @@ def evaluate_bags(args, show_progress: bool = True):
     tolerance = (0 if not headerless else int(args.tolerance_ms * 1e6) if args.tolerance_ms is not None
                  else default_tolerance_ns(truth))
     return evaluate(truth, estimates, {c: m.shapes for c, m in models.items()}, tolerance_ns=tolerance,
-                    dropped_frames=dropped, inputs_seen=extra.get('inputs_seen'), info=info)
+                    dropped_frames=dropped, inputs_seen=extra.get('inputs_seen'), info=info,
+                    certificate_frames=certificates)
 
 
 def main_unchecked(argv=None) -> int:
