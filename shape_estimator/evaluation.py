@@ -680,8 +680,8 @@ def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = Non
     return '\n'.join(lines) + '\n'
 
 
-def _seconds(value) -> str:
-    return 'never' if value is None else f'{value:.1f}'
+def _seconds(value, none: str = 'never') -> str:
+    return none if value is None else f'{value:.1f}'
 
 
 def _fused_cell(fused: Mapping) -> str:
@@ -706,11 +706,14 @@ def track_lines(tracks: Mapping) -> list:
              f'({_percent(totals["certified_share"])}; {totals["frames_certified_by_estimate"]} by the estimate, '
              f'{totals["frames_certified_in_background"]} on ~/certified'
              + ('' if certificates is None else f', which received {certificates["received"]} certificates, '
-                f'{certificates["matched"]} of a detected car')
-             + f'); {totals["cars_certified"]} of {totals["cars"]} cars certified at least once; largest gap '
-             f'between two certified frames of a car {_seconds(totals["largest_certified_gap_s"])} s; first '
-             f'certificate at most {_seconds(totals["first_certificate_after_s_max"])} s after a certified car\'s '
-             'first detection.',
+                f'{certificates["matched"]} of a detected car and its track')
+             + f'); {totals["cars_certified"]} of {totals["cars"]} cars certified at least once'
+             + ('' if not totals['cars_certified'] else
+                f'; largest gap between two certified frames of a car '
+                + ('n/a (no car certified twice)' if totals['largest_certified_gap_s'] is None
+                   else f'{totals["largest_certified_gap_s"]:.1f} s') + '; first certificate '
+                f'at most {_seconds(totals["first_certificate_after_s_max"])} s after a certified car\'s first '
+                'detection') + '.',
              f'- **Rotation**: error median {_format(totals["rotation_error_deg"]["median"])}°, max '
              f'{_format(totals["rotation_error_deg"]["max"])}°; {totals["rotation_errors_over_30_deg"]} estimates '
              f'off by more than {CATASTROPHIC_DEG:g}°.',
@@ -727,7 +730,7 @@ def track_lines(tracks: Mapping) -> list:
                      f'{car["frames_on_road"]} | {car["frames_detected"]} | {car["frames_estimated"]} | '
                      f'{car["frames_certified"]} | {_percent(car["certified_share"])} | '
                      f'{_seconds(car["first_certificate_after_s"])} | '
-                     f'{"n/a" if car["largest_certified_gap_s"] is None else _seconds(car["largest_certified_gap_s"])} | '
+                     f'{_seconds(car["largest_certified_gap_s"], "n/a")} | '
                      f'{_format(rotation["median"])} / {_format(rotation["max"])} | '
                      f'{car["rotation_errors_over_30_deg"]} | {_format(car["shape_error"]["median"])} | '
                      + ' | '.join(_fused_cell(f) for f in car['fused'].values()) + ' |')

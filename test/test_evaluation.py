@@ -342,7 +342,8 @@ def track_scenario():
         detections, entries = [], []
         if k in CAR_7_FRAMES:
             detections.append(TruthDetection(0, 'box', np.eye(3), np.array([1.0, 0.0]), track_id=7))
-            entries.append(EstimatedDetection(0, failed=False, certified=k in (1, 2), rotation=about_z(car_7_rotation_error(k)),
+            entries.append(EstimatedDetection(0, failed=False, certified=k in (1, 2),
+                                              rotation=about_z(car_7_rotation_error(k)),
                                               coefficients=np.array([1 - car_7_single(k), car_7_single(k)]),
                                               track_id='a' if k < 6 else 'b',
                                               fused_coefficients=np.array([1 - car_7_fused(k), car_7_fused(k)])))
@@ -492,7 +493,8 @@ def test_shape_eval_reads_track_ids_fused_shapes_and_the_certified_topic(tmp_pat
                 if d.fused_coefficients is not None:
                     entry.fused_coefficients = [float(c) for c in d.fused_coefficients]
             entries.append(entry)
-        return ShapeEstimateArray(header=Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id='camera'), estimates=entries)
+        return ShapeEstimateArray(header=Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id='camera'),
+                                  estimates=entries)
 
     bag = tmp_path / 'recorded'
     with BagWriter(bag) as writer:
@@ -500,7 +502,8 @@ def test_shape_eval_reads_track_ids_fused_shapes_and_the_certified_topic(tmp_pat
         writer.add_topic(f'{NODE}/estimates', 'shape_estimator_msgs/msg/ShapeEstimateArray')
         writer.add_topic(f'{NODE}/certified', 'shape_estimator_msgs/msg/ShapeEstimateArray')
         for truth in truths:
-            writer.write('/ground_truth/scenes', truth.stamp_ns, serialize_message(String(data=json.dumps(truth.to_dict()))))
+            writer.write('/ground_truth/scenes', truth.stamp_ns,
+                         serialize_message(String(data=json.dumps(truth.to_dict()))))
         for topic, frames in (('estimates', estimates), ('certified', certificates)):
             for frame in frames:
                 writer.write(f'{NODE}/{topic}', frame.stamp_ns + 5_000_000, serialize_message(typed(frame)))

@@ -131,3 +131,21 @@ def test_shape_bag_play_and_record_commands(peer, tmp_path):
     assert 35.0 < np.median(np.diff(arrivals)) < 65.0, np.diff(arrivals)
     assert arrivals[-1] - arrivals[0] < 800.0
     assert time.monotonic() - started < TIMEOUT_S
+
+
+def test_the_demo_plays_a_stream_and_reports_per_track(tmp_path):
+    """make demo's default, short: a stream of one car slot played at its rate into the node with
+    background certificates, recorded, evaluated; the report has the per-track part."""
+    output = tmp_path / 'demo'
+    demo = subprocess.run([sys.executable, '-m', 'shape_estimator.cli.demo_pipeline', '--output-dir', str(output),
+                           '--cars', '1', '--trajectory', 'pass', '--duration', '4', '--seed', '3',
+                           '--background-certify-evaluations', '20'],
+                          env=node_environment(), cwd=REPO_ROOT, capture_output=True, text=True, timeout=180)
+    assert demo.returncode == 0, demo.stdout[-3000:] + demo.stderr[-3000:]
+    assert '## Per track' in demo.stdout and '| car | track ids |' in demo.stdout
+    summary = json.loads((output / 'report' / 'report.json').read_text())
+    cars, totals = summary['tracks']['cars'], summary['tracks']['totals']
+    assert cars and totals['frames_detected'] == summary['overall']['detections'] > 0
+    assert totals['frames_estimated'] > 0 and totals['certificates'] is not None   # ~/certified was recorded
+    assert all(car['track_ids'] for car in cars if car['frames_estimated'] >= 3)  # the tracker confirmed them
+    assert (output / 'report' / 'tracks.csv').exists()

@@ -1,19 +1,30 @@
 """The demo (``make demo``): synthesize, replay into the node, record, evaluate, report.
 
-    python -m shape_estimator.cli.demo_pipeline [--output-dir out/demo] [--frames-per-rate 5]
-                                                [--rate 0.5] [--solver shape_sharp] [--noise-bound 10]
+    python -m shape_estimator.cli.demo_pipeline [--output-dir out/demo] [--trajectory mixed] [--cars 3]
+                                                [--duration 20] [--rate 5] [--outlier-rate 0.2]
+                                                [--background-certify-evaluations 150]
+    python -m shape_estimator.cli.demo_pipeline --sweep [--frames-per-rate 5] [--rate 0.5]
+                                                [--outlier-rates 0,0.1,...,0.7] [--depth 25]
 
-1. ``shape-bag synth``: a bag of car keypoints from the shipped car model
-   (config/models/car.yaml) seen by a perspective camera on the road, 1 px noise, sweeping
-   outlier rates 0, 10, ..., 70 %, ``--frames-per-rate`` frames each, at ``--rate`` Hz;
+1. ``shape-bag synth``: from the shipped car model (config/models/car.yaml), a perspective camera
+   1.5 m above the road, 1 px noise. By default a smooth stream (``--trajectory``): ``--cars``
+   cars driving past the camera (each slot's next car enters when the last one left; keypoints
+   appear and disappear with the pose), ``--duration`` seconds at ``--rate`` Hz with
+   ``--outlier-rate`` outliers per car and frame. With ``--sweep``: independent views of a car
+   ``--depth`` m away sweeping the outlier rates 0, 10, ..., 70 %, ``--frames-per-rate`` frames
+   each, at ``--rate`` Hz (default 0.5);
 2. the node (``python -m shape_estimator.node``) as its own process, PointCloud2 input,
-   intrinsics from camera_info (and as parameters for the first frame), the default queue (depth 1: frames arriving during a solve
-   replace the one waiting, and are counted as dropped);
+   intrinsics from camera_info (and as parameters for the first frame), tracking on, the
+   default queue (depth 1: frames arriving while the solver processes are busy replace the one
+   waiting, and are counted as dropped); for a stream, certificates beside the estimates
+   (``background_certify_evaluations``, recorded from ~/certified);
 3. ``shape-bag play`` of the bag into it and ``shape-bag record`` of the inputs, the ground
    truth and the node's outputs (this process, over DDS on loopback only: the Fast DDS profile
    config/fastdds_localhost.xml and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST);
-4. ``shape-eval`` of the recording; the summary is printed, the report (Markdown, JSON,
-   CSV, plots) written under the output directory.
+4. ``shape-eval`` of the recording; the summary is printed (per frame, and for a stream per
+   track: each true car's frames certified, the gaps between its certificates, its track ids
+   and identity switches, its fused shape), the report (Markdown, JSON, CSV, plots) written
+   under the output directory.
 
 The play rate is the recorded one: with a solver slower than the frame period the node drops
 frames, and the report says so (missing frames, dropped by the node). Everything is written
@@ -31,6 +42,7 @@ import time
 from pathlib import Path
 
 from ..bag import bag_info
+from ..problem import ProblemError
 from ..resources import resolve_share_path
 from ..solvers import SOLVERS
 from . import bag as bag_cli
@@ -48,6 +60,8 @@ OUTPUT_TYPES = {f'{NODE}/poses': 'geometry_msgs/msg/PoseArray',
                 f'{NODE}/certificates': 'diagnostic_msgs/msg/DiagnosticArray',
                 f'{NODE}/estimates': 'shape_estimator_msgs/msg/ShapeEstimateArray',   # what shape-eval reads first
                 '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+CERTIFIED_TYPES = {f'{NODE}/certified': 'shape_estimator_msgs/msg/ShapeEstimateArray'}   # background certificates
+STREAM_RATE_HZ, SWEEP_RATE_HZ = 5.0, 0.5
 
 
 def loopback_environment() -> dict:
@@ -102,20 +116,42 @@ class NodeLauncher:
 def parse_args(argv):
     parser = argparse.ArgumentParser(prog='demo_pipeline', description=__doc__.split('\n\n')[0])
     parser.add_argument('--output-dir', default='out/demo', help='everything goes here (replaced each run)')
-    parser.add_argument('--frames-per-rate', type=int, default=5, help='frames per outlier rate (default 5)')
-    parser.add_argument('--rate', type=float, default=0.5, help='frames per second played (default 0.5)')
-    parser.add_argument('--outlier-rates', default='0,0.1,0.2,0.3,0.4,0.5,0.6,0.7')
+    parser.add_argument('--rate', type=float, default=None,
+                        help=f'frames per second played (default {STREAM_RATE_HZ:g}; --sweep: {SWEEP_RATE_HZ:g})')
+    stream = parser.add_argument_group('the stream (default)')
+    stream.add_argument('--trajectory', default='mixed', choices=bag_cli.STREAM_TRAJECTORIES,
+                        help='how the cars drive (default mixed: each car passes, turns or stops and goes)')
+    stream.add_argument('--cars', type=int, default=3, help='cars on the road at a time (default 3)')
+    stream.add_argument('--duration', type=float, default=20.0, help='seconds of stream (default 20)')
+    stream.add_argument('--outlier-rate', type=float, default=0.2,
+                        help='share of each detection\'s keypoints replaced by outliers (default 0.2)')
+    stream.add_argument('--background-certify-evaluations', type=int, default=150,
+                        help='the node\'s certificate search budget beside the estimates, recorded from '
+                             '~/certified (default 150; 0: off)')
+    sweep = parser.add_argument_group('--sweep: independent views sweeping the outlier rate')
+    sweep.add_argument('--sweep', action='store_true', help='independent views instead of a stream')
+    sweep.add_argument('--frames-per-rate', type=int, default=5, help='frames per outlier rate (default 5)')
+    sweep.add_argument('--outlier-rates', default='0,0.1,0.2,0.3,0.4,0.5,0.6,0.7')
+    sweep.add_argument('--depth', type=float, default=25.0, help='car distance in metres (default 25)')
     parser.add_argument('--solver', default='shape_sharp', choices=sorted(SOLVERS))
     parser.add_argument('--noise-bound', type=float, default=10.0, help='inlier bound in pixels (default 10)')
     parser.add_argument('--certify-time-limit', type=float, default=0.3,
                         help='SCS time budget per SDP solve in seconds (default 0.3); not certified in time is WARN')
-    parser.add_argument('--depth', type=float, default=25.0, help='car distance in metres (default 25)')
     parser.add_argument('--noise-px', type=float, default=1.0)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--queue-depth', type=int, default=1, help="the node's input queue (default 1)")
     parser.add_argument('--drain-timeout', type=float, default=120.0,
                         help='after the last frame, wait at most this long for the node to finish (seconds)')
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.rate is None:
+        args.rate = SWEEP_RATE_HZ if args.sweep else STREAM_RATE_HZ
+    return args
+
+
+def background_evaluations(args) -> int:
+    """The node's background certificate budget: the stream's option; off for the sweep's
+    independent views (no track lives long enough)."""
+    return 0 if args.sweep else max(int(args.background_certify_evaluations), 0)
 
 
 def stage(message: str) -> float:
@@ -169,6 +205,10 @@ def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsi
                   'categories': '[car]', 'model_files': f'[{MODEL}]', 'default_category': 'car',
                   'solver': args.solver, 'noise_bound': float(args.noise_bound), 'queue_depth': args.queue_depth,
                   'certify_time_limit_s': float(args.certify_time_limit)}
+    output_types = dict(OUTPUT_TYPES)
+    if background_evaluations(args):
+        parameters['background_certify_evaluations'] = background_evaluations(args)
+        output_types.update(CERTIFIED_TYPES)
     node = NodeLauncher(parameters, log_path).start()
     loopback_environment()
     rclpy.init()
@@ -182,13 +222,13 @@ def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsi
     try:
         input_types = {topic: info.msgtype for topic, info in bag_info(input_bag).topics.items()}
         with BagWriter(recorded_bag) as writer:
-            recorder = bag_cli.Recorder(peer, writer, types={**input_types, **OUTPUT_TYPES}, log=False)
+            recorder = bag_cli.Recorder(peer, writer, types={**input_types, **output_types}, log=False)
             player = bag_cli.Player(peer, input_bag)
             needed = {topic: 1 for topic in input_types}
             needed['/keypoints'] = needed['/camera_info'] = 2        # the node and the recorder
             started = time.monotonic()
             while not (player.wait_for_subscribers(needed, timeout_s=0.5)
-                       and all(recorder.subscriptions[t].get_publisher_count() >= 1 for t in OUTPUT_TYPES
+                       and all(recorder.subscriptions[t].get_publisher_count() >= 1 for t in output_types
                                if t != '/diagnostics')):
                 if not node.running():
                     raise InputError(f'the node exited (status {node.process.returncode}):\n{node.log_tail()}')
@@ -213,8 +253,10 @@ def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsi
                 # (so that its last health report, recorded too, covers the whole run).
                 accounted = max(health.accounted, recorder.counts[certificates])
                 if accounted > done:
+                    certified = (f', {recorder.counts[f"{NODE}/certified"]} background certificates'
+                                 if f'{NODE}/certified' in output_types else '')
                     bar.update(accounted - done, note=f'{recorder.counts[certificates]} estimated, '
-                                                      f'{health.dropped} dropped')
+                                                      f'{health.dropped} dropped{certified}')
                     done = accounted
                 if health.accounted >= frames:
                     break
@@ -241,11 +283,36 @@ def replay_and_record(input_bag: Path, recorded_bag: Path, frames: int, intrinsi
     return result
 
 
+def synthesize(input_bag: Path, args) -> dict:
+    """The demo's input bag: the stream, or with --sweep the independent views."""
+    if args.sweep:
+        rates = bag_cli.parse_rates(args.outlier_rates)
+        start = stage(f'synthesizing {len(rates)} outlier rates x {args.frames_per_rate} independent views of the '
+                      f'car model at {args.rate:g} Hz -> {input_bag}')
+        summary = bag_cli.synthesize(input_bag, model_file=MODEL, outlier_rates=rates,
+                                     frames_per_rate=args.frames_per_rate, rate_hz=args.rate, seed=args.seed,
+                                     camera='perspective', rotation='road', depth=args.depth, noise_px=args.noise_px)
+        print(f'    {summary["frames"]} frames, {summary["duration_s"]:.0f} s of data '
+              f'({time.monotonic() - start:.1f} s)', flush=True)
+        return summary
+    start = stage(f'synthesizing a {args.duration:g} s stream of {args.cars} car slots ({args.trajectory}) at '
+                  f'{args.rate:g} Hz, {100 * args.outlier_rate:.0f} % outliers -> {input_bag}')
+    try:
+        summary = bag_cli.synthesize_stream(input_bag, model_file=MODEL, seed=args.seed, trajectory=args.trajectory,
+                                            duration_s=args.duration, rate_hz=args.rate, cars=args.cars,
+                                            outlier_rate=args.outlier_rate, noise_px=args.noise_px)
+    except ProblemError as error:
+        option = bag_cli.STREAM_OPTIONS.get(error.field, '--' + error.field.replace('_', '-'))
+        raise InputError(f'{option}: {error}') from None
+    print(f'    {summary["frames"]} frames, {summary["detections"]} detections of {summary["cars"]} cars, '
+          f'{summary["duration_s"]:.0f} s of data ({time.monotonic() - start:.1f} s)', flush=True)
+    return summary
+
+
 def main_unchecked(argv=None) -> int:
     args = parse_args(argv)
     if args.frames_per_rate < 1:
         raise InputError('--frames-per-rate: must be >= 1')
-    rates = bag_cli.parse_rates(args.outlier_rates)
     output = Path(args.output_dir)
     total_start = time.monotonic()
     for name in ('input', 'recorded', 'report'):
@@ -255,20 +322,18 @@ def main_unchecked(argv=None) -> int:
     output.mkdir(parents=True, exist_ok=True)
     input_bag, recorded_bag, report_dir = output / 'input', output / 'recorded', output / 'report'
 
-    start = stage(f'synthesizing {len(rates)} outlier rates x {args.frames_per_rate} frames of the car model '
-                  f'at {args.rate:g} Hz -> {input_bag}')
-    summary = bag_cli.synthesize(input_bag, model_file=MODEL, outlier_rates=rates,
-                                 frames_per_rate=args.frames_per_rate, rate_hz=args.rate, seed=args.seed,
-                                 camera='perspective', rotation='road', depth=args.depth, noise_px=args.noise_px)
+    summary = synthesize(input_bag, args)
     frames = summary['frames']
-    print(f'    {frames} frames, {summary["duration_s"]:.0f} s of data ({time.monotonic() - start:.1f} s)', flush=True)
-
-    start = stage(f'starting the node ({args.solver}, noise bound {args.noise_bound:g} px), playing the bag into '
-                  f'it and recording into {recorded_bag}')
+    background = background_evaluations(args)
+    start = stage(f'starting the node ({args.solver}, noise bound {args.noise_bound:g} px'
+                  + (f', background certificates with {background} evaluations' if background else '')
+                  + f'), playing the bag into it and recording into {recorded_bag}')
     live = replay_and_record(input_bag, recorded_bag, frames, summary['intrinsics'], args, output / 'node.log')
+    recorded = live['recorded']
     print(f'    played {sum(live["played"].values())} messages in {live["play_s"]:.0f} s; recorded '
-          f'{live["recorded"].get(f"{NODE}/certificates", 0)} outputs for {frames} frames '
-          f'(node exit status {live["node_exit"]}, log {output / "node.log"}) ({time.monotonic() - start:.0f} s)',
+          f'{recorded.get(f"{NODE}/certificates", 0)} outputs for {frames} frames'
+          + (f', {recorded.get(f"{NODE}/certified", 0)} background certificates' if background else '')
+          + f' (node exit status {live["node_exit"]}, log {output / "node.log"}) ({time.monotonic() - start:.0f} s)',
           flush=True)
 
     start = stage('evaluating the recording')
@@ -279,7 +344,8 @@ def main_unchecked(argv=None) -> int:
     print(f'    ({time.monotonic() - start:.1f} s)\n', flush=True)
     print(markdown_summary(evaluation, report_dir))
     print(f'Demo finished in {time.monotonic() - total_start:.0f} s.')
-    print(f'Report:  {written["markdown"]}\nJSON:    {written["json"]}\nCSV:     {written["csv"]}')
+    print(f'Report:  {written["markdown"]}\nJSON:    {written["json"]}\nCSV:     {written["csv"]}'
+          + (f' (per detection), {written["tracks_csv"]} (per car)' if 'tracks_csv' in written else ''))
     print(f'Plots:   {written["errors_plot"]}\n         {written["latency_plot"]}\n         {written["certified_plot"]}')
     print(f'Bags:    {input_bag} (synthesized), {recorded_bag} (inputs, truth and node outputs)')
     return 0
