@@ -56,42 +56,61 @@ not enter the track's motion and its shape is not fused, unless ``adopt_after`` 
 inconsistent estimates agree with each other (then the track re-starts its motion from them:
 the object really moved so, or the earlier poses were wrong).
 
-Shape fusion (:attr:`Track.fused_coefficients`): every CameraEstimate carries the
-Gauss-Newton model of its frame's data term in the coefficients with the pose marginalized,
-D_f(c_f + d) ~ D_f(c_f) + 2 g_f^T d + d^T H_f d (``shape_gradient``, ``shape_information``),
-and its prior weight lambda_f. The fused coefficients minimize
+Shape fusion (:attr:`Track.fused_coefficients`, :func:`joint_fusion`): the frames of one
+object share one shape c and each has its own pose, so the track's shape comes from the joint
+objective over the last ``fusion_window`` fused frames,
 
-    sum_f w_f [2 g_f^T (c - c_f) + (c - c_f)^T H_f (c - c_f)] + lambda |c - 1/K|^2
+    sum_f w_f D_f(pose_f, c) + lambda |c - 1/K|^2,    c on the simplex (c >= 0, sum c = 1),
 
-over the simplex (c >= 0, sum c = 1; :func:`simplex_qp`, an exact active-set method), over the
-last ``fusion_window`` fused frames with the forgetting weights w_f = 2^(-age_f /
-fusion_half_life_s) (a bad frame does not stick forever). Frames whose estimate is suspect
-(CameraEstimate.suspect non-empty) or inconsistent with the track are not fused. The prior is
-counted once, with the weight the solver's rule gives (shape_prior sigma^2 / sigma_c^2,
-:func:`fused_prior_weight`) for the pixel noise sigma pooled over the fused frames: the
-frames share one shape, so its K - 1 unknowns come out of the whole track's redundancy, not
-each frame's (a frame's own estimate of sigma is inflated when its shape is weakly
-determined, and falls back to noise_bound / 3 when the frame has no redundancy: on car
-streams with 1 px noise the frames' lambda_f were 3 to 10 times the pooled one; measured
-offline on 32 cars of bench_streams' 1car_10hz and 3cars_10hz streams (8 s, 0, 20 and 40 %
-outliers), the fused shape error after 1 s, as a ratio to the car's single-frame median,
-had a median of 0.65 with the pooled weight against 0.74 with the median lambda_f, after 5 s
-0.52 against 0.56). Without ``shape_prior`` (None) the weight is the median of the frames'
-lambda_f.
+D_f the sum of frame f's inliers' squared residuals (the pinhole, or weak perspective), with
+the forgetting weights w_f = 2^(-age_f / fusion_half_life_s) (a bad frame does not stick
+forever). Frames whose estimate is suspect (CameraEstimate.suspect non-empty) or
+inconsistent with the track are not fused. It is minimized by Gauss-Newton with the poses
+eliminated: each frame enters with the Schur-complement model of its data term in c at its
+pose, D_f(c_f + d) ~ D_f(c_f) + 2 g_f^T d + d^T H_f d (CameraEstimate.shape_gradient,
+shape_information at the frame's own estimate at first), the sum of the models plus the
+prior is minimized over the simplex (:func:`simplex_qp`, an exact active-set method), and
+the frames whose model was taken more than RELINEARIZE_TOLERANCE from that minimum are
+re-linearized there (:func:`relinearize`: the pose's Gauss-Newton step at that shape, the
+model taken anew; at most RELINEARIZE_BUDGET frames per update, the farthest first), until
+none is. The model of a frame is local (the pose moves with the shape), so the frames'
+own models, summed where they were taken, missed the joint minimum: on 30 car streams
+(pass, turn, stop_and_go, seeds 0-9, 20 % outliers) the error of that sum after 5 s was
+0.029 m on average against 0.018 m for the joint minimum. To re-linearize a frame the track
+keeps the detection's keypoints from the association and weighs the estimate's inliers as
+the solver did (1, or their scores: whichever reproduces the estimate's own
+shape_information); a frame where neither does keeps its own model.
+
+The published shape is the mean of the posterior exp(-(joint objective) / (2 sigma^2)) on
+the simplex (the joint minimum's quadratic model, truncated to the simplex;
+:func:`simplex_posterior_mean`, a Gibbs sampler whose chains a track continues from update to
+update; ``fused_estimate='mode'``: the minimum itself). The minimum sits on a face of the
+simplex wherever the data leave the shape undetermined (one side of a car seen for a
+second), where the posterior's mass is not; the mean is the estimate of least expected
+squared error under the model (on the 30 streams: 0.025 against 0.029 m after 1 s, 0.017
+against 0.018 m after 5 s). The prior is counted once, with the weight the solver's rule
+gives (shape_prior sigma^2 / sigma_c^2, :func:`fused_prior_weight`) for the pixel noise
+sigma pooled over the fused frames (:func:`pooled_noise_sq`): the frames share one shape, so
+its K - 1 unknowns come out of the whole track's redundancy, not each frame's (a frame's own
+estimate of sigma is inflated when its shape is weakly determined, and falls back to
+noise_bound / 3 when the frame has no redundancy). Without ``shape_prior`` (None) the weight
+is the median of the frames' lambda_f.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.special import ndtr, ndtri
 from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics
-from .perspective import Hypothesis, ImageModel, metric_shape, perspective_residuals
+from .perspective import MIN_DEPTH_FRACTION, Hypothesis, ImageModel, metric_shape, perspective_residuals
 from .problem import ProblemError, validate_basis
 from .rotations import exp_so3, rotation_angle_deg
 
@@ -100,6 +119,17 @@ TENTATIVE, CONFIRMED, DELETED = 'tentative', 'confirmed', 'deleted'
 _INFEASIBLE = 1e12
 # simplex_qp's relative ridge.
 RIDGE = 1e-10
+# joint_fusion: Gauss-Newton rounds at most per fusion, how far (max |c_f - c|) a frame's model
+# may be linearized from the fused shape before it is re-linearized, and how many a track
+# re-linearizes per update at most; the posterior mean's Gibbs sampler.
+FUSION_ROUNDS = 4
+RELINEARIZE_TOLERANCE = 1e-3
+RELINEARIZE_BUDGET = 40
+POSTERIOR_CHAINS = 128
+POSTERIOR_SWEEPS = 8          # from the mode: 3 burn-in sweeps, 5 averaged
+POSTERIOR_BURN_IN = 3
+POSTERIOR_CONTINUED_SWEEPS = 5   # from the chains of the track's previous fusion: 1 burn-in sweep, 4 averaged
+POSTERIOR_CONTINUED_BURN_IN = 1
 
 
 @dataclass(frozen=True)
@@ -123,6 +153,7 @@ class TrackerConfig:
     fusion_window: int = 150          # fused frames kept per track
     fusion_half_life_s: float = 10.0  # forgetting: a frame's weight halves with this age (inf: none)
     shape_prior: float | None = 1.0   # the solver's shape_prior (None: the prior weight is the frames' median)
+    fused_estimate: str = 'mean'      # the fused shape: 'mean' of the track's posterior, or its 'mode'
 
     def validate(self) -> 'TrackerConfig':
         for name in ('confirm_hits', 'confirm_window', 'max_misses', 'min_keypoints', 'velocity_poses',
@@ -143,6 +174,8 @@ class TrackerConfig:
             raise ProblemError('shape_prior', f'must be >= 0 or None, got {self.shape_prior!r}')
         if not (np.isfinite(self.gate_fraction) and self.gate_fraction >= 0):
             raise ProblemError('gate_fraction', f'must be >= 0, got {self.gate_fraction!r}')
+        if self.fused_estimate not in ('mean', 'mode'):
+            raise ProblemError('fused_estimate', f"must be 'mean' or 'mode', got {self.fused_estimate!r}")
         return self
 
 
@@ -150,7 +183,11 @@ class TrackerConfig:
 class FusionTerm:
     """One frame's data term in the coefficients (see the module docstring); residual_sq:
     the sum of its inliers' squared residuals (pixels^2) and inliers their count, for the
-    noise level pooled over the track (NaN and 0 when unknown)."""
+    noise level pooled over the track (NaN and 0 when unknown). With ``keypoints`` (N, 2),
+    ``weights`` (N,) (the inliers' weights, 0 elsewhere), ``rotation`` and ``position`` (the
+    frame's estimate) the frame's data term itself is known and the fusion re-linearizes it at
+    the fused shape (:func:`joint_fusion`); without, its model (information, gradient at
+    coefficients) is used as it is."""
 
     stamp_s: float
     coefficients: np.ndarray      # c_f (sum 1)
@@ -159,6 +196,15 @@ class FusionTerm:
     prior_weight: float           # lambda_f
     residual_sq: float = float('nan')
     inliers: int = 0
+    keypoints: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    rotation: np.ndarray | None = None
+    position: np.ndarray | None = None
+
+    @property
+    def has_data(self) -> bool:
+        return self.keypoints is not None and self.weights is not None and self.rotation is not None \
+            and self.position is not None
 
 
 @dataclass(frozen=True)
@@ -295,44 +341,343 @@ def coefficient_variance(num_shapes: int) -> float:
     return (K - 1) / (K ** 2 * (K + 1.0)) if K > 1 else 1.0
 
 
+def pooled_noise_sq(terms, num_shapes: int) -> float:
+    """The pixel noise variance sigma^2 pooled over the frames, sum_f residual_sq_f /
+    (sum_f (2 n_f - 6) - (K - 1)) (each frame's pose and the one shape of the track); NaN when
+    a frame does not say (no residuals) or there is no redundancy."""
+    terms = list(terms)
+    if not terms or any(not (np.isfinite(term.residual_sq) and term.inliers > 0) for term in terms):
+        return float('nan')
+    redundancy = sum(2 * term.inliers - 6 for term in terms) - (num_shapes - 1)
+    if redundancy <= 0:
+        return float('nan')
+    return float(sum(term.residual_sq for term in terms) / redundancy)
+
+
 def fused_prior_weight(terms, num_shapes: int, shape_prior: float | None = None) -> float:
     """The weight lambda of the prior, counted once over the frames: with ``shape_prior``
     (the solver's), shape_prior sigma^2 / sigma_c^2 for the pixel noise sigma pooled over the
-    frames, sigma^2 = sum_f residual_sq_f / (sum_f (2 n_f - 6) - (K - 1)) (each frame's pose
-    and the one shape of the track); the median of the frames' lambda_f when the frames do not
+    frames (:func:`pooled_noise_sq`); the median of the frames' lambda_f when the frames do not
     say (no residuals, no redundancy) or without shape_prior."""
     terms = list(terms)
     median = float(np.median([term.prior_weight for term in terms]))
     if shape_prior is None:
         return median
-    known = [term for term in terms if np.isfinite(term.residual_sq) and term.inliers > 0]
-    if len(known) < len(terms):
+    noise_sq = pooled_noise_sq(terms, num_shapes)
+    if not np.isfinite(noise_sq):
         return median
-    redundancy = sum(2 * term.inliers - 6 for term in known) - (num_shapes - 1)
-    if redundancy <= 0:
-        return median
-    noise_sq = sum(term.residual_sq for term in known) / redundancy
     return float(shape_prior) * noise_sq / coefficient_variance(num_shapes)
 
 
-def fuse_shape(terms, num_shapes: int, half_life_s: float = np.inf, start=None,
-               shape_prior: float | None = None) -> np.ndarray | None:
-    """The fused coefficients of FusionTerms (see the module docstring; the prior's weight from
-    :func:`fused_prior_weight`), None without terms."""
-    terms = list(terms)
-    if not terms:
-        return None
-    newest = max(term.stamp_s for term in terms)
-    mean = np.full(num_shapes, 1.0 / num_shapes)
-    prior = fused_prior_weight(terms, num_shapes, shape_prior)
+def _forgetting(terms, half_life_s: float) -> np.ndarray:
     stamps = np.array([term.stamp_s for term in terms])
-    weights = 0.5 ** ((newest - stamps) / half_life_s) if np.isfinite(half_life_s) else np.ones(len(terms))
+    if not np.isfinite(half_life_s):
+        return np.ones(len(terms))
+    return 0.5 ** ((stamps.max() - stamps) / half_life_s)
+
+
+def _frames_model(rotations, positions, coefficients, basis, keypoints, weights, image: ImageModel,
+                  with_model: bool = True):
+    """For F frames at once (rotations (F, 3, 3), positions (F, 3), one shape c, keypoints
+    (F, M, 2), weights (F, M) and ``basis`` (F, M, K, 3): each frame's M points, see
+    :func:`_gathered`): each frame's data term D_f = sum_i w_fi |r_fi|^2 (inf when a
+    used point is at or behind the camera plane) and, with_model, its Gauss-Newton blocks
+    J^T W J (F, 6 + K, 6 + K) and J^T W r (F, 6 + K) in (omega, p, c) as
+    perspective.image_jacobian (R <- exp([omega]_x) R)."""
+    fx, fy = image.intrinsics.fx, image.intrinsics.fy
+    shape = np.einsum('k,fmkj->fmj', coefficients, basis)                    # (F, M, 3)
+    RS = shape @ np.transpose(rotations, (0, 2, 1))                           # (F, M, 3)
+    X = RS + positions[:, None, :]
+    depth = np.broadcast_to(positions[:, 2:3], X.shape[:2]) if image.weak else X[:, :, 2]
+    used = weights > 0
+    mean_depth = np.sum(np.abs(depth) * used, axis=1) / np.maximum(np.count_nonzero(used, axis=1), 1)
+    invalid = np.any(used & (depth <= MIN_DEPTH_FRACTION * np.maximum(mean_depth, 1e-12)[:, None]), axis=1)
+    safe = np.where(used, depth, 1.0)
+    safe = np.where(np.abs(safe) < 1e-300, 1e-300, safe)
+    inv_z = 1.0 / safe
+    u = fx * X[:, :, 0] * inv_z + image.intrinsics.cx
+    v = fy * X[:, :, 1] * inv_z + image.intrinsics.cy
+    residuals = np.where(used[:, :, None], np.stack([u, v], axis=2) - keypoints, 0.0)   # (F, N, 2)
+    objective = np.sum(weights * np.sum(residuals * residuals, axis=2), axis=1)
+    objective[invalid] = np.inf
+    if not with_model:
+        return objective, None, None
+    F, N = weights.shape
+    dpi = np.zeros((F, N, 2, 3))
+    dpi[:, :, 0, 0] = fx * inv_z
+    dpi[:, :, 1, 1] = fy * inv_z
+    dpi_dp = dpi.copy()
+    dpi_dp[:, :, 0, 2] = -fx * X[:, :, 0] * inv_z ** 2
+    dpi_dp[:, :, 1, 2] = -fy * X[:, :, 1] * inv_z ** 2
+    if not image.weak:
+        dpi = dpi_dp
+    skew = np.zeros((F, N, 3, 3))                                             # -[R S_i]_x
+    skew[..., 0, 1], skew[..., 0, 2] = RS[..., 2], -RS[..., 1]
+    skew[..., 1, 0], skew[..., 1, 2] = -RS[..., 2], RS[..., 0]
+    skew[..., 2, 0], skew[..., 2, 1] = RS[..., 1], -RS[..., 0]
+    RB = rotations[:, None] @ np.transpose(basis, (0, 1, 3, 2))             # (F, M, 3, K)
+    jacobian = np.concatenate([dpi @ skew, dpi_dp, dpi @ RB], axis=3)        # (F, N, 2, 6 + K)
+    root = np.sqrt(weights)[:, :, None, None]
+    weighted = (jacobian * root).reshape(F, 2 * N, -1)
+    gram = np.transpose(weighted, (0, 2, 1)) @ weighted
+    gradient = (np.transpose(weighted, (0, 2, 1)) @ (residuals * root[..., 0]).reshape(F, 2 * N, 1))[..., 0]
+    return objective, gram, gradient
+
+
+def _gathered(basis, keypoints, weights):
+    """The used points of F frames (keypoints (F, N, 2), weights (F, N)), padded to the most
+    any frame uses (weight 0): (keypoints (F, M, 2), weights (F, M), basis (F, M, K, 3))."""
+    keypoints, weights = np.asarray(keypoints, dtype=float), np.asarray(weights, dtype=float)
+    used = weights > 0
+    M = max(int(np.max(np.count_nonzero(used, axis=1))), 1)
+    order = np.argsort(~used, axis=1, kind='stable')[:, :M]                  # used points first
+    rows = np.arange(len(weights))[:, None]
+    gathered_weights = np.where(used[rows, order], weights[rows, order], 0.0)
+    gathered_basis = np.transpose(basis, (1, 0, 2))[order]                    # (F, M, K, 3)
+    return keypoints[rows, order], gathered_weights, gathered_basis
+
+
+def _schur(gram, gradient):
+    """The blocks' model in c with the pose eliminated: H = H_cc - H_cp H_pp^-1 H_pc,
+    g = g_c - H_cp H_pp^-1 g_p, and the pose step's parts (H_pp^-1 H_pc, H_pp^-1 g_p)."""
+    Hpp, Hpc = gram[:, :6, :6], gram[:, :6, 6:]
+    scale = np.maximum(np.einsum('fii->f', Hpp) / 6.0, 1e-300)
+    Hpp = Hpp + 1e-12 * scale[:, None, None] * np.eye(6)
+    solved = np.linalg.solve(Hpp, np.concatenate([Hpc, gradient[:, :6, None]], axis=2))
+    coupling, pose_gradient = solved[:, :, :-1], solved[:, :, -1]
+    information = gram[:, 6:, 6:] - np.einsum('fpi,fpj->fij', Hpc, coupling)
+    shape_gradient = gradient[:, 6:] - np.einsum('fpi,fp->fi', Hpc, pose_gradient)
+    return 0.5 * (information + np.transpose(information, (0, 2, 1))), shape_gradient, coupling, pose_gradient
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """What :func:`joint_fusion` found: ``coefficients`` the published fused shape (the
+    posterior mean, or the mode with estimator 'mode'); ``mode`` the joint minimum;
+    ``quadratic``, ``linear``: the model c^T Q c + 2 b^T c of the joint objective at the mode;
+    ``noise_sq`` the pooled pixel noise variance (NaN: unknown); ``terms``: the terms with the
+    models they were re-linearized to (same order); ``chains``: the posterior sampler's final
+    states (chains, K), None when the mode is published; ``relinearized``: how many frame
+    models were re-linearized."""
+
+    coefficients: np.ndarray
+    mode: np.ndarray
+    quadratic: np.ndarray
+    linear: np.ndarray
+    noise_sq: float
+    terms: list
+    chains: np.ndarray | None = None
+    relinearized: int = 0
+
+
+def _models_sum(terms, forgetting, prior, mean):
+    """The joint objective's model c^T Q c + 2 b^T c from the terms' models and the prior."""
     information = np.array([term.information for term in terms])
     linearized = (np.array([term.gradient for term in terms])
                   - np.einsum('fij,fj->fi', information, np.array([term.coefficients for term in terms])))
-    quadratic = prior * np.eye(num_shapes) + np.tensordot(weights, information, axes=1)
-    linear = -prior * mean + weights @ linearized
-    return simplex_qp(quadratic, linear, start=start)
+    quadratic = prior * np.eye(len(mean)) + np.tensordot(forgetting, information, axes=1)
+    return quadratic, -prior * mean + forgetting @ linearized
+
+
+def relinearize(terms, coefficients, basis, image: ImageModel) -> list:
+    """The terms (with data) re-linearized at ``coefficients``: each frame's pose moved by the
+    Gauss-Newton step of its data term at that shape (kept where the step does not lower the
+    frame's cost), its Schur-complement model (information, gradient) taken there."""
+    terms = list(terms)
+    if not terms:
+        return []
+    c = np.asarray(coefficients, dtype=float)
+    keypoints, weights, frame_basis = _gathered(basis, [t.keypoints for t in terms], [t.weights for t in terms])
+    rotations = np.array([t.rotation for t in terms], dtype=float)
+    positions = np.array([t.position for t in terms], dtype=float)
+    objective, gram, gradient = _frames_model(rotations, positions, c, frame_basis, keypoints, weights, image)
+    Hpp = gram[:, :6, :6] + 1e-12 * np.maximum(np.einsum('fii->f', gram[:, :6, :6]) / 6.0, 1e-300)[:, None, None] * np.eye(6)
+    step = -np.linalg.solve(Hpp, gradient[:, :6, None])[..., 0]            # the pose at this shape
+    moved_rotations = Rotation.from_rotvec(step[:, :3]).as_matrix() @ rotations
+    moved_positions = positions + step[:, 3:]
+    moved = _frames_model(moved_rotations, moved_positions, c, frame_basis, keypoints, weights, image)
+    better = moved[0] <= objective
+    rotations = np.where(better[:, None, None], moved_rotations, rotations)
+    positions = np.where(better[:, None], moved_positions, positions)
+    gram = np.where(better[:, None, None], moved[1], gram)
+    gradient = np.where(better[:, None], moved[2], gradient)
+    information, shape_gradient = _schur(gram, gradient)[:2]
+    out = []
+    for i, term in enumerate(terms):
+        if not (np.all(np.isfinite(information[i])) and np.all(np.isfinite(shape_gradient[i]))):
+            out.append(term)
+            continue
+        out.append(replace(term, coefficients=c.copy(), information=information[i], gradient=shape_gradient[i],
+                           rotation=rotations[i], position=positions[i]))
+    return out
+
+
+def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: float = np.inf, start=None,
+                 shape_prior: float | None = None, estimator: str = 'mean', rounds: int = FUSION_ROUNDS,
+                 budget: int | None = None, tolerance: float = RELINEARIZE_TOLERANCE, seed: int = 0,
+                 chains=None) -> FusionResult | None:
+    """The track's shape from its frames (see the module docstring), None without terms.
+
+    The joint objective sum_f w_f D_f(pose_f, c) + lambda |c - 1/K|^2 over the frames' poses
+    and the one shape c on the simplex, by Gauss-Newton with the poses eliminated: the simplex
+    QP of the sum of the terms' models (each frame's Schur complement at its pose and the shape
+    it was linearized at), then the terms with data whose shape is more than ``tolerance`` from
+    the QP's (largest first, at most ``budget`` a round; None: all) re-linearized there
+    (:func:`relinearize`), for up to ``rounds`` rounds or until none is. A term without data
+    keeps its model. ``start``: where the QP starts. Then, with estimator 'mean', the mean of
+    the posterior exp(-(model at the mode) / (2 sigma^2)) on the simplex
+    (:func:`simplex_posterior_mean`, sigma^2 pooled over the frames), its chains continued from
+    ``chains`` (a previous result's, e.g. before the newest frame: fewer sweeps) or started at
+    the mode."""
+    terms = list(terms)
+    if not terms:
+        return None
+    if estimator not in ('mean', 'mode'):
+        raise ProblemError('estimator', f"must be 'mean' or 'mode', got {estimator!r}")
+    basis = np.asarray(basis, dtype=float)
+    K = basis.shape[0]
+    image = image or ImageModel.weak_perspective()
+    mean = np.full(K, 1.0 / K)
+    prior = fused_prior_weight(terms, K, shape_prior)
+    forgetting = _forgetting(terms, half_life_s)
+    quadratic, linear = _models_sum(terms, forgetting, prior, mean)
+    c = simplex_qp(quadratic, linear, start=start)
+    count = 0
+    for _ in range(rounds):
+        distance = np.array([np.max(np.abs(term.coefficients - c)) if term.has_data else 0.0 for term in terms])
+        stale = np.flatnonzero(distance > tolerance)
+        if stale.size == 0:
+            break
+        stale = stale[np.argsort(-distance[stale], kind='stable')][:budget]
+        for i, term in zip(stale, relinearize([terms[i] for i in stale], c, basis, image)):
+            terms[i] = term
+        count += len(stale)
+        quadratic, linear = _models_sum(terms, forgetting, prior, mean)
+        c = simplex_qp(quadratic, linear, start=c)
+    mode = c
+    noise_sq = pooled_noise_sq(terms, K)
+    if shape_prior is not None and shape_prior > 0 and prior > 0:
+        noise_sq = prior * coefficient_variance(K) / float(shape_prior)
+    coefficients, states = mode, None
+    if estimator == 'mean' and np.isfinite(noise_sq) and noise_sq > 0:
+        if chains is not None and np.shape(chains) == (POSTERIOR_CHAINS, K):
+            coefficients, states = simplex_posterior_mean(
+                quadratic, linear, noise_sq, chains, sweeps=POSTERIOR_CONTINUED_SWEEPS,
+                burn_in=POSTERIOR_CONTINUED_BURN_IN, seed=seed, return_chains=True)
+        else:
+            coefficients, states = simplex_posterior_mean(quadratic, linear, noise_sq, mode, seed=seed,
+                                                          return_chains=True)
+    return FusionResult(coefficients, mode, quadratic, linear, float(noise_sq), terms, states, count)
+
+
+def _truncated_normal(rng, low, high):
+    """A draw of N(0, 1) truncated to [low, high] per entry (low <= high) and that truncated
+    normal's mean (inverse CDF on the side of the interval nearer the mean, so that tails are
+    exact; an interval without mass in double precision gives its end nearer the mean)."""
+    flip = low > 0
+    a = np.where(flip, -high, low)                   # a <= 0
+    b = np.where(flip, -low, high)
+    lower, upper = ndtr(a), ndtr(b)
+    mass = upper - lower
+    u = lower + rng.random(len(a)) * mass
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        draw = ndtri(np.maximum(u, 1e-300))
+        mean = (np.exp(-0.5 * a * a) - np.exp(-0.5 * np.minimum(b * b, 1e4))) / (np.sqrt(2 * np.pi) * mass)
+    ok = mass > 0
+    draw = np.where(ok, np.minimum(np.maximum(draw, a), b), b)
+    mean = np.where(ok & np.isfinite(mean), np.minimum(np.maximum(mean, a), b), b)
+    return np.where(flip, -draw, draw), np.where(flip, -mean, mean)
+
+
+def simplex_posterior_mean(quadratic, linear, noise_sq: float, start, chains: int = POSTERIOR_CHAINS,
+                           sweeps: int = POSTERIOR_SWEEPS, burn_in: int = POSTERIOR_BURN_IN,
+                           seed: int = 0, return_chains: bool = False):
+    """The mean of the density exp(-(c^T Q c + 2 b^T c) / (2 noise_sq)) on the simplex
+    {c >= 0, sum c = 1} (Q positive definite on sum c = 0; ``start`` a point of the simplex,
+    e.g. the mode), by Gibbs sampling in the coordinates that whiten it on sum c = 0 (each
+    conditional a truncated normal on the interval c >= 0 leaves): ``chains`` chains from
+    ``start`` (a point, or (chains, K) points of the simplex: one per chain), averaged after
+    ``burn_in`` sweeps (Rao-Blackwellized: the conditionals' means, not the draws, are
+    averaged). Deterministic for a seed. ``start`` (the mode) if Q is not positive
+    definite there. With return_chains, (mean, the chains' final states (chains, K))."""
+    Q = 0.5 * (np.asarray(quadratic, dtype=float) + np.asarray(quadratic, dtype=float).T)
+    b = np.asarray(linear, dtype=float)
+    K = len(b)
+    start = np.asarray(start, dtype=float)
+    if K == 1:
+        return np.ones(1)
+    U = _simplex_basis(K)
+    centre = np.full(K, 1.0 / K)
+    A = U.T @ Q @ U / noise_sq
+    a = U.T @ (Q @ centre + b) / noise_sq
+    try:
+        L = np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        point = start if start.ndim == 1 else start.mean(axis=0)
+        return (point.copy(), None) if return_chains else point.copy()
+    mapping = U @ np.linalg.inv(L).T                   # c = centre + mapping @ x, x ~ N(mu, I) truncated
+    mu = -L.T @ np.linalg.solve(A, a)
+    rng = np.random.default_rng(seed)
+    points = np.broadcast_to(start, (chains, K)) if start.ndim == 1 else start
+    chains = len(points)
+    x = (points - centre) @ U @ L                       # the whitened coordinates: L^T U^T (c - centre)
+    c = centre + x @ mapping.T                          # (chains, K)
+    total = np.zeros(K - 1)
+    count = 0
+    # per direction j: rest + mapping[:, j] t >= 0 bounds t below where mapping[k, j] > 0, above where < 0
+    bounds = []
+    for j in range(K - 1):
+        column = mapping[:, j]
+        up, down = np.flatnonzero(column > 1e-15), np.flatnonzero(column < -1e-15)
+        bounds.append((column, up, -1.0 / column[up], down, -1.0 / column[down]))
+    infinite = np.full(chains, np.inf)
+    for sweep in range(sweeps):
+        for j, (column, up, up_scale, down, down_scale) in enumerate(bounds):
+            rest = c - x[:, j, None] * column              # c with x_j = 0
+            low = (rest[:, up] * up_scale).max(axis=1) if up.size else -infinite
+            high = (rest[:, down] * down_scale).min(axis=1) if down.size else infinite
+            high = np.maximum(high, low)
+            draw, conditional = _truncated_normal(rng, low - mu[j], high - mu[j])
+            x[:, j] = np.minimum(np.maximum(mu[j] + draw, low), high)
+            c = rest + x[:, j, None] * column
+            if sweep >= burn_in:
+                total[j] += float(np.sum(mu[j] + conditional))
+        if sweep >= burn_in:
+            count += chains
+    mean = np.clip(centre + mapping @ (total / count), 0.0, None)
+    mean = mean / mean.sum()
+    return (mean, np.clip(c, 0.0, None)) if return_chains else mean
+
+
+@functools.lru_cache(maxsize=16)
+def _simplex_basis(count: int) -> np.ndarray:
+    """An orthonormal basis (count x count - 1) of {x : sum x = 0}."""
+    basis, _ = np.linalg.qr(np.eye(count)[:, :-1] - 1.0 / count)
+    return basis
+
+
+def fuse_shape(terms, num_shapes: int, half_life_s: float = np.inf, start=None,
+               shape_prior: float | None = None, basis=None, image: ImageModel | None = None,
+               estimator: str = 'mode') -> np.ndarray | None:
+    """The fused coefficients of FusionTerms, None without terms. Without ``basis`` (or
+    without terms that carry their data) and with estimator 'mode': the minimum of the terms'
+    models plus the prior once (the prior's weight from :func:`fused_prior_weight`), the
+    simplex QP; otherwise :func:`joint_fusion`'s coefficients."""
+    terms = list(terms)
+    if not terms:
+        return None
+    if basis is not None:
+        return joint_fusion(terms, basis, image, half_life_s, start, shape_prior, estimator=estimator).coefficients
+    prior = fused_prior_weight(terms, num_shapes, shape_prior)
+    quadratic, linear = _models_sum(terms, _forgetting(terms, half_life_s), prior, np.full(num_shapes, 1.0 / num_shapes))
+    c = simplex_qp(quadratic, linear, start=start)
+    if estimator == 'mean':
+        noise_sq = pooled_noise_sq(terms, num_shapes)
+        if shape_prior is not None and shape_prior > 0 and prior > 0:
+            noise_sq = prior * coefficient_variance(num_shapes) / float(shape_prior)
+        if np.isfinite(noise_sq) and noise_sq > 0:
+            return simplex_posterior_mean(quadratic, linear, noise_sq, c)
+    return c
 
 
 class Track:
@@ -355,9 +700,13 @@ class Track:
         self.pending = []                                # consecutive inconsistent (stamp_s, rotation, position)
         self.coefficients = None                         # the last accepted estimate's
         self.terms = deque(maxlen=config.fusion_window)
+        self._frames = {stamp_ns: (self.last_keypoints, np.asarray(detection.scores, dtype=float))}
         self.updates = 0
         self.estimates = 0
         self._fused = None
+        self._fused_mode = None
+        self._fused_chains = None
+        self.fusion = None                               # the last FusionResult (fused_coefficients computes it)
         self._fused_valid = False
         self._motion_cache = None
         self._tracker = tracker
@@ -369,6 +718,14 @@ class Track:
     @property
     def confirmed(self) -> bool:
         return self.state == CONFIRMED
+
+    def _remember(self, stamp_ns, detection, keep: int = 64) -> None:
+        """The keypoints and scores of the detection associated at ``stamp_ns``, for the
+        fusion once its estimate is back (the ``keep`` newest frames in flight at most)."""
+        self._frames[stamp_ns] = (np.asarray(detection.keypoints, dtype=float),
+                                  np.asarray(detection.scores, dtype=float))
+        while len(self._frames) > keep:
+            del self._frames[next(iter(self._frames))]
 
     @property
     def alive(self) -> bool:
@@ -391,8 +748,14 @@ class Track:
         """The shape fused over the track's frames (None before one was fused)."""
         if not self._fused_valid:
             config = self._tracker.config
-            self._fused = fuse_shape(self.terms, self._tracker.num_shapes, config.fusion_half_life_s,
-                                     start=self._fused, shape_prior=config.shape_prior)
+            result = joint_fusion(self.terms, self._tracker.basis, self._tracker.image, config.fusion_half_life_s,
+                                  start=self._fused_mode, shape_prior=config.shape_prior,
+                                  estimator=config.fused_estimate, budget=RELINEARIZE_BUDGET,
+                                  chains=self._fused_chains)
+            if result is not None:
+                self._fused, self._fused_mode, self._fused_chains = result.coefficients, result.mode, result.chains
+                self.terms = deque(result.terms, maxlen=self.terms.maxlen)
+                self.fusion = result
             self._fused_valid = True
         return None if self._fused is None else self._fused.copy()
 
@@ -560,6 +923,7 @@ class Tracker:
             track.last_seen_ns = stamp_ns
             track.last_keypoints = np.asarray(detection.keypoints, dtype=float)
             track.last_visible = self._visible(detection)
+            track._remember(stamp_ns, detection)
             seen.add(track.track_id)
             pairs[i] = (detection, track)
         for track in self.tracks:
@@ -634,6 +998,7 @@ class Tracker:
         object with rotation, position, coefficients, suspect, shape_information,
         shape_gradient, prior_weight; None when the solve failed)."""
         track.updates += 1
+        detection = track._frames.pop(stamp_ns, None)
         if estimate is None:
             return TrackUpdate(track.track_id, track.state, '', False, False, track.fused_coefficients)
         track.estimates += 1
@@ -667,12 +1032,46 @@ class Tracker:
         if (not status and not getattr(estimate, 'suspect', '') and information is not None and gradient is not None
                 and np.all(np.isfinite(information)) and np.all(np.isfinite(gradient))):
             residual_sq, inliers = _residuals_of(estimate)
+            keypoints, weights = self._frame_data(estimate, detection)
             track.terms.append(FusionTerm(stamp_s, np.asarray(estimate.coefficients, dtype=float),
                                           np.asarray(information, dtype=float), np.asarray(gradient, dtype=float),
-                                          float(getattr(estimate, 'prior_weight', 0.0)), residual_sq, inliers))
+                                          float(getattr(estimate, 'prior_weight', 0.0)), residual_sq, inliers,
+                                          keypoints, weights,
+                                          None if keypoints is None else np.asarray(estimate.rotation, dtype=float),
+                                          None if keypoints is None else np.asarray(estimate.position, dtype=float)))
             track._fused_valid = False
             fused = True
         return TrackUpdate(track.track_id, track.state, status, fused, adopted, track.fused_coefficients)
+
+
+    def _frame_data(self, estimate, detection) -> tuple:
+        """(keypoints, weights) of the frame's data term for the fusion to re-linearize: the
+        detection's keypoints (the ones associated at the estimate's stamp) with the estimate's
+        inliers weighted 1 (binary weights) or by their scores, whichever reproduces the
+        estimate's own shape model (shape_information at its pose and shape) -- else (None,
+        None): the frame enters with its own model."""
+        inliers = getattr(getattr(estimate, 'weak', None), 'inliers', None)
+        if detection is None or inliers is None:
+            return None, None
+        keypoints, scores = detection
+        inliers = np.asarray(inliers, dtype=bool)
+        if inliers.shape != (self.num_keypoints,) or not np.all(np.isfinite(keypoints[inliers])):
+            return None, None
+        keypoints = np.where(inliers[:, None], keypoints, 0.0)
+        reference = np.asarray(estimate.shape_information, dtype=float)
+        scale = max(float(np.max(np.abs(reference))), 1e-300)
+        for weights in (inliers.astype(float), np.where(inliers, scores, 0.0)):
+            if not np.any(weights > 0):
+                continue
+            gathered = _gathered(self.basis, keypoints[None], weights[None])
+            _, gram, gradient = _frames_model(np.asarray(estimate.rotation, dtype=float)[None],
+                                              np.asarray(estimate.position, dtype=float)[None],
+                                              np.asarray(estimate.coefficients, dtype=float), gathered[2],
+                                              gathered[0], gathered[1], self.image)
+            information = _schur(gram, gradient)[0][0]
+            if np.all(np.isfinite(information)) and np.max(np.abs(information - reference)) <= 1e-6 * scale:
+                return keypoints, weights
+        return None, None
 
 
 def _residuals_of(estimate) -> tuple[float, int]:
@@ -743,6 +1142,6 @@ def identity_switches(assignments) -> dict:
 
 
 __all__ = ['se3_exp', 'se3_log', 'se3_log_many', 'TrackerConfig', 'Tracker', 'Trackers', 'Track', 'TrackUpdate',
-           'FusionTerm', 'simplex_qp',
+           'FusionTerm', 'FusionResult', 'simplex_qp', 'joint_fusion', 'simplex_posterior_mean', 'pooled_noise_sq',
            'fuse_shape', 'fused_prior_weight', 'coefficient_variance',
            'identity_switches', 'TENTATIVE', 'CONFIRMED', 'DELETED']

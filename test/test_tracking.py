@@ -381,7 +381,8 @@ def test_two_consistent_surprises_are_adopted():
 @functools.lru_cache(maxsize=None)
 def fused_over_a_stream(trajectory: str, seed: int):
     """5 s of one car at 10 Hz (20 % outliers, 1 px), solved in order with the track's
-    prediction: (median single-frame shape error, {age: fused shape error})."""
+    prediction: {age: (fused shape error after the frames up to that age, median single-frame
+    shape error of those frames, median single-frame error of all 51 frames)} at 1 and 5 s."""
     stream = generate_stream(CAR, StreamConfig(trajectory=trajectory, cars=1, duration_s=6.0, rate_hz=10.0,
                                                outlier_rate=0.2, noise_px=1.0), seed=seed)
     car = stream.cars[0]
@@ -390,57 +391,77 @@ def fused_over_a_stream(trajectory: str, seed: int):
     _, out = tracked(stream, shipped_solver(), frames)
     assert len({track.track_id for _, _, track, _, _ in out}) == 1
     single = [shape_error(e.coefficients, item.truth.metric_coefficients, CAR.shapes) for _, item, _, e, _ in out]
-    fused = {round(frame.time_s - frames[0].time_s, 3):
-             shape_error(u.fused_coefficients, item.truth.metric_coefficients, CAR.shapes)
-             for frame, item, _, _, u in out}
-    return float(np.median(single)), fused
+    result = {}
+    for index, (frame, item, _, _, update) in enumerate(out):
+        age = round(frame.time_s - frames[0].time_s, 3)
+        if age in (1.0, 5.0):
+            result[age] = (shape_error(update.fused_coefficients, item.truth.metric_coefficients, CAR.shapes),
+                           float(np.median(single[:index + 1])), float(np.median(single)))
+    return result
 
 
 def short_of_half(measured: str):
     return pytest.mark.xfail(strict=True, reason=(
-        f'measured: {measured}; one side of a car seen from one direction leaves much of its shape undetermined '
-        '(the single frames are barely better than the mean shape there), and the fused shape is the joint '
-        'estimate of the frames (test_the_fused_shape_is_the_joint_estimate_of_the_frames): the target is not '
-        'reached on this stream'))
+        f'measured: {measured}; the frames of the first second are nearly one view of the car, which leaves part '
+        'of its shape undetermined whatever the number of frames (the joint estimate of the frames with their '
+        'poses free, test_the_fused_shape_is_the_joint_estimate_of_the_frames, is no better there; with the '
+        'true poses it would be 0.008-0.015 m): the target is not reached on this stream'))
 
 
-@pytest.mark.parametrize('trajectory, seed, age', [
-    # Since the frames' shape prior is weighed by their calibrated noise level, single frames are
-    # better (pass: 0.032 m median, was 0.070 m) and the fusion of their models falls short of
-    # half: the frames of one pass share their errors (similar views), so adding their
-    # information overstates it (a fused prior 4 times stronger gives 0.021 m after 1 s).
+# (trajectory, seed, age): the targets met, or marked with what was measured (single frames:
+# the median single-frame error of the frames up to that age / of all 51).
+FUSED_TARGETS = [
     pytest.param('pass', 3, 1.0, marks=short_of_half(
-        'fused 0.045 m after 1 s against half the single-frame median, 0.016 m')),
+        'fused 0.030 m after 1 s against single frames 0.025 m (up to 1 s) / 0.032 m (all); the mean shape is '
+        '0.100 m off')),
     pytest.param('pass', 3, 5.0, marks=short_of_half(
-        'fused 0.044 m after 5 s against half the single-frame median, 0.016 m')),
+        'fused 0.020 m after 5 s against single frames 0.032 / 0.032 m (the car passes seen from one side)')),
     pytest.param('turn', 3, 1.0, marks=short_of_half(
-        'fused 0.024 m after 1 s against half the single-frame median, 0.016 m (the car drives away, seen from '
-        'behind, for its first seconds)')),
-    ('turn', 3, 5.0),
+        'fused 0.018 m after 1 s against single frames 0.034 / 0.032 m (the car drives away, seen from behind, '
+        'for its first seconds)')),
+    ('turn', 3, 5.0),            # 0.003 m against 0.032 / 0.032 m
     pytest.param('stop_and_go', 3, 1.0, marks=short_of_half(
-        'fused 0.055 m after 1 s against half the single-frame median, 0.017 m (the car waits at 15 m, seen from '
-        'behind, 10 inliers a frame; the mean shape is 0.038 m off)')),
+        'fused 0.043 m after 1 s against single frames 0.036 / 0.035 m (the car waits at 15 m, seen from behind, '
+        '10 inliers a frame; the mean shape is 0.038 m off)')),
     pytest.param('stop_and_go', 3, 5.0, marks=short_of_half(
-        'fused 0.038 m after 5 s against half the single-frame median, 0.017 m (as after 1 s, then driving off '
-        'still seen from behind)'))])
+        'fused 0.029 m after 5 s against single frames 0.035 / 0.035 m (as after 1 s, then driving off still '
+        'seen from behind)')),
+    ('pass', 1, 1.0),            # 0.007 m against 0.015 / 0.028 m
+    ('pass', 1, 5.0),            # 0.008 m against 0.028 / 0.028 m
+]
+
+
+@pytest.mark.parametrize('trajectory, seed, age', FUSED_TARGETS)
 def test_fused_shape_error_after_1_and_5_s_is_at_most_half_the_single_frame_median(trajectory, seed, age):
-    single, fused = fused_over_a_stream(trajectory, seed)
-    assert fused[age] <= 0.5 * single, (fused[age], single)
+    fused, single, single_all = fused_over_a_stream(trajectory, seed)[age]
+    assert fused <= 0.5 * single, (f'fused {fused:.3f} m after {age:g} s against single frames {single:.3f} m '
+                                   f'(median up to {age:g} s), {single_all:.3f} m (all)')
+
+
+@pytest.mark.parametrize('trajectory, seed', [('pass', 3), ('turn', 3), ('stop_and_go', 3), ('turn', 0),
+                                              ('stop_and_go', 0), ('pass', 1)])
+def test_the_fused_shape_is_never_far_worse_than_the_single_frames(trajectory, seed):
+    # Where the target is not met, the fused shape is still about as good as a single frame
+    # (measured: at most 1.23 times the better of the two medians, stop_and_go seed 3 after 1 s;
+    # before the frames were re-linearized at the fused shape, 1.77 times, pass seed 3).
+    for age, (fused, single, single_all) in fused_over_a_stream(trajectory, seed).items():
+        assert fused <= 1.5 * min(single, single_all), (age, fused, single, single_all)
 
 
 def test_the_fused_shape_is_the_joint_estimate_of_the_frames():
-    """The fused coefficients against an independent joint solve: the sum over the frames of
-    the data term with each frame's pose re-optimized (perspective.refine with the shape
-    fixed) plus the prior once, minimized over the simplex by SLSQP."""
+    """The track's joint minimum against an independent joint solve: the sum over the frames of
+    the data term with each frame's pose re-optimized (perspective.refine with the shape fixed)
+    plus the prior once, minimized over the simplex by SLSQP; the published shape is the mean of
+    the posterior of that minimum's model, against a long independent sampler run."""
     from shape_estimator.perspective import ImageModel, refine
-    from shape_estimator.tracking import fused_prior_weight
-    stream = generate_stream(CAR, StreamConfig(trajectory='turn', cars=1, duration_s=6.0, rate_hz=10.0,
+    from shape_estimator.tracking import fused_prior_weight, simplex_posterior_mean
+    stream = generate_stream(CAR, StreamConfig(trajectory='pass', cars=1, duration_s=6.0, rate_hz=10.0,
                                                outlier_rate=0.2, noise_px=1.0), seed=3)
     car = stream.cars[0]
-    frames = [f for f in stream.frames if any(d.track_id == car.track_id for d in f.detections)][30:38]
+    frames = [f for f in stream.frames if any(d.track_id == car.track_id for d in f.detections)][:11]
     _, out = tracked(stream, shipped_solver(), frames)
     track = out[-1][2]
-    assert len(track.terms) == len(frames)
+    assert len(track.terms) == len(frames) and all(term.has_data for term in track.terms)
     prior = fused_prior_weight(track.terms, K, 1.0)
     image = ImageModel(INTRINSICS)
 
@@ -452,21 +473,28 @@ def test_the_fused_shape_is_the_joint_estimate_of_the_frames():
             total += refine(estimate.rotation, estimate.position, c, keypoints, weights, CAR.shapes, image,
                             fit_shape=False, iterations=20).objective
         return total
-    fused = track.fused_coefficients
-    best = minimize(joint, fused, method='SLSQP', bounds=[(0, 1)] * K,
+    track.fused_coefficients
+    mode = track.fusion.mode
+    best = minimize(joint, np.full(K, 1.0 / K), method='SLSQP', bounds=[(0, 1)] * K,
                     constraints=[{'type': 'eq', 'fun': lambda x: x.sum() - 1}],
-                    options={'ftol': 1e-10, 'eps': 1e-6, 'maxiter': 30}).x
+                    options={'ftol': 1e-10, 'eps': 1e-6, 'maxiter': 100}).x
     best = np.clip(best, 0, None) / np.clip(best, 0, None).sum()
     mean = np.full(K, 1.0 / K)
-    assert joint(best) <= joint(fused) + 1e-6
-    # the fused shape has at least 95 % of what the joint solve gains over the mean shape ...
-    assert joint(fused) - joint(best) <= 0.05 * (joint(mean) - joint(best))
-    # ... and is better than every frame's own shape on the frames together
-    assert all(joint(fused) < joint(estimate.coefficients) for _, _, _, estimate, _ in out)
-    # (measured: 179.26 against 179.24 px^2, the mean shape 358.6, the frames' own 194-224; shape errors
-    # 0.015 m fused, 0.014 m joint, 0.076 m the mean shape)
-    errors = [shape_error(c, car.metric_coefficients, CAR.shapes) for c in (fused, best, mean)]
-    assert abs(errors[0] - errors[1]) < 0.005 and errors[0] < 0.5 * errors[2]
+    # the track's mode is the joint minimum (to the Gauss-Newton tolerance) ...
+    assert joint(mode) <= joint(best) + 0.01 * (joint(mean) - joint(best))
+    assert shape_error(mode, best, CAR.shapes) < 0.002
+    # ... and better than every frame's own shape on the frames together
+    assert all(joint(mode) < joint(estimate.coefficients) for _, _, _, estimate, _ in out)
+    # the published shape: the posterior mean of the mode's model (a long run with other random numbers)
+    result = track.fusion
+    long_run = simplex_posterior_mean(result.quadratic, result.linear, result.noise_sq, result.mode, chains=256,
+                                      sweeps=200, burn_in=20, seed=11)
+    assert shape_error(track.fused_coefficients, long_run, CAR.shapes) < 0.003
+    # Measured: mode 0.040 m from the truth, SLSQP 0.040 m, posterior mean 0.030 m, the frames'
+    # median 0.025 m, the mean shape 0.100 m (the frames see one side of the car: the mode
+    # puts the shape on a face of the simplex that the data cannot tell from the truth).
+    errors = [shape_error(c, car.metric_coefficients, CAR.shapes) for c in (mode, track.fused_coefficients, mean)]
+    assert errors[1] < errors[0] and errors[1] < 0.5 * errors[2], errors
 
 
 # ---------------------------------------------------------------------------- fusion
@@ -498,6 +526,43 @@ def test_simplex_qp_meets_kkt_and_is_never_worse_than_slsqp():
         x = np.clip(reference.x, 0, None)
         x /= x.sum()
         assert objective <= float(x @ Q @ x + 2 * b @ x) + 1e-7 * max(1.0, abs(objective))
+
+
+def simplex_mean_by_quadrature(Q, b, noise_sq, points=801):
+    """The mean of exp(-(c^T Q c + 2 b^T c) / (2 noise_sq)) on the triangle {c >= 0, sum c = 1}
+    by the midpoint rule on a grid of (c_0, c_1)."""
+    grid = (np.arange(points) + 0.5) / points
+    c0, c1 = np.meshgrid(grid, grid, indexing='ij')
+    inside = c0 + c1 < 1
+    c = np.stack([c0[inside], c1[inside], 1 - c0[inside] - c1[inside]], axis=1)
+    exponent = -(np.einsum('ni,ij,nj->n', c, Q, c) + 2 * c @ b) / (2 * noise_sq)
+    density = np.exp(exponent - exponent.max())
+    return density @ c / density.sum()
+
+
+def test_the_posterior_mean_on_the_simplex_against_quadrature():
+    from scipy.stats import truncnorm
+    from shape_estimator.tracking import simplex_posterior_mean
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        A = rng.normal(size=(2, 3)) * rng.uniform(1, 30)
+        Q = A.T @ A + rng.uniform(0.1, 3) * np.eye(3)
+        centre = rng.dirichlet(np.ones(3)) + rng.normal(scale=0.4, size=3) * (trial % 3)   # inside, near, outside
+        b = -Q @ centre
+        noise_sq = rng.uniform(0.5, 4)
+        mode = simplex_qp(Q, b)
+        expected = simplex_mean_by_quadrature(Q, b, noise_sq)
+        long_run = simplex_posterior_mean(Q, b, noise_sq, mode, chains=256, sweeps=300, burn_in=20, seed=trial)
+        assert np.max(np.abs(long_run - expected)) < 0.004, (trial, long_run, expected)
+        shipped = simplex_posterior_mean(Q, b, noise_sq, mode, seed=trial)        # the tracker's settings
+        assert np.max(np.abs(shipped - expected)) < 0.03, (trial, shipped, expected)
+    # two shapes: a truncated normal on [0, 1] along c_0
+    Q = np.array([[40.0, 0.0], [0.0, 0.0]])
+    b = np.array([-40.0 * 0.9, 0.0])                        # c_0 ~ N(0.9, noise_sq / 40) on [0, 1]
+    sd = np.sqrt(2.0 / 40.0)
+    expected = truncnorm((0 - 0.9) / sd, (1 - 0.9) / sd, loc=0.9, scale=sd).mean()
+    found = simplex_posterior_mean(Q, b, 2.0, np.array([0.9, 0.1]), chains=256, sweeps=200, burn_in=10)
+    assert found[0] == pytest.approx(expected, abs=0.003) and found.sum() == pytest.approx(1.0)
 
 
 def test_fusion_of_exact_quadratic_models_is_the_joint_minimum_with_the_prior_once():
@@ -550,7 +615,8 @@ def test_a_bad_frame_fades_and_leaves_the_window():
     with_bad = fuse_shape([bad] + good, K)
     faded = fuse_shape([bad] + good, K, half_life_s=0.5)
     assert np.linalg.norm(faded - truth) < 0.25 * np.linalg.norm(with_bad - truth)
-    tracker = Tracker("car", CAR, INTRINSICS, TrackerConfig(fusion_window=10, fusion_half_life_s=np.inf))
+    tracker = Tracker("car", CAR, INTRINSICS, TrackerConfig(fusion_window=10, fusion_half_life_s=np.inf,
+                                                            fused_estimate='mode'))
     frame = generate_stream(CAR, StreamConfig(trajectory='circle', cars=1, duration_s=0.1), seed=1).frames[0]
     (_, track), = tracker.associate(0, detections_of(frame))
     pose = dict(rotation=road_rotation(0.0, 0.1, 0.0), position=np.array([0.0, 1.0, 15.0]), prior_weight=1.0)
