@@ -27,6 +27,16 @@ Metrics, per detection (Sec. 7 of Yang & Carlone 2020):
   measured at their true position, both among the observed keypoints (when the estimate
   carries per-keypoint inliers);
 - certified: the certificate of Theorem 8 (level OK); latency and solve time in ms.
+
+Streams (truth detections with the object's persistent ``track_id``, frames listing the
+objects on the road that gave no detection): an entry of the node's ~/certified (the
+``certificate_frames``) belongs to the truth detection with its index in the frame whose estimate
+has its stamp, when it names the track that estimate gave the detection; :func:`track_report`
+gives per true object and in total the frames on the road, detected, estimated and certified
+(:func:`is_certified`), the first certificate after the first detection and the largest gap
+between two certified frames, rotation errors, the estimator's track ids and identity switches
+(shape_estimator.tracking.identity_switches), and the fused shape error after 1 s and 5 s
+(:func:`fused_after`) against the single frames'.
 """
 from __future__ import annotations
 

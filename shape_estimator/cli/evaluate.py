@@ -6,7 +6,8 @@
 Live: the bags (merged) hold the inputs, the ground truth (from ``shape-bag synth``, replayed)
 and the node's outputs, as ``shape-bag record`` writes them: ``NODE/estimates`` (the typed
 shape_estimator_msgs/ShapeEstimateArray, preferred when present) or ``NODE/poses``,
-``NODE/coefficients`` and ``NODE/certificates``; and ``/diagnostics``. Offline: the
+``NODE/coefficients`` and ``NODE/certificates``; ``NODE/certified`` (the background
+certificates, when recorded); and ``/diagnostics``. Offline: the
 estimator runs in this process on the bag's inputs through shape_estimator.pipeline (the
 node's code, no DDS), with the intrinsics of the bag's camera_info.
 
@@ -22,7 +23,9 @@ coefficients (Float64MultiArray, no header) are paired with the poses in publica
 
 Output: a Markdown summary on stdout, and in the report directory report.md, report.json,
 detections.csv and the plots (errors_by_outlier_rate.png, latency_histogram.png,
-certified_rate.png). A truth frame without outputs is reported as missing.
+certified_rate.png); for a stream (truth with track ids) the per-track report too
+(shape_estimator.evaluation.track_report; tracks.csv). A truth frame without outputs is reported
+as missing.
 """
 from __future__ import annotations
 
