@@ -685,8 +685,8 @@ def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = Non
     if report_dir is not None:
         lines += ['', f'Report: {Path(report_dir) / "report.md"} (JSON: report.json, per detection: detections.csv'
                       + (', per car: tracks.csv' if 'tracks' in summary else '')
-                      + ('; plots: errors_by_outlier_rate.png, latency_histogram.png, certified_rate.png)'
-                         if plots else ')')]
+                      + ('; plots: errors_by_outlier_rate.png, latency_histogram.png, certified_rate.png'
+                         + (', tracks_timeline.png' if 'tracks' in summary else '') + ')' if plots else ')')]
     return '\n'.join(lines) + '\n'
 
 
@@ -813,7 +813,8 @@ def _write_csv(path: Path, rows: Sequence[Mapping], names: Sequence[str]) -> Non
 
 def write_plots(evaluation: Evaluation, directory) -> dict:
     """Fig. 2 of the paper (shape error on top, rotation error below, box plots per outlier
-    rate), a latency histogram and the certified rate per outlier rate."""
+    rate), a latency histogram, the certified rate per outlier rate and, for a stream, a
+    timeline per true car of its detections (not estimated, estimated, certified)."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -882,6 +883,32 @@ def write_plots(evaluation: Evaluation, directory) -> dict:
     written['certified_plot'] = directory / 'certified_rate.png'
     figure.savefig(written['certified_plot'], dpi=100)
     plt.close(figure)
+
+    tracked = [r for r in evaluation.records if r.truth_track_id is not None]
+    if tracked:
+        # Per true car, a row of its detections over time: not estimated, estimated, certified.
+        cars = sorted({r.truth_track_id for r in tracked})
+        origin = min(r.stamp_ns for r in evaluation.records)
+        figure, axis = plt.subplots(figsize=(10, 1.6 + 0.4 * len(cars)))
+        for label, color, size, chosen in (
+                ('detected, no estimate', 'tab:red', 40, lambda r: r.status in ('missing', 'failed')),
+                ('estimated', 'tab:gray', 40,
+                 lambda r: r.status in ('certified', 'uncertified') and not is_certified(r)),
+                ('certified', 'tab:green', 90, is_certified)):
+            points = [((r.stamp_ns - origin) / 1e9, cars.index(r.truth_track_id)) for r in tracked if chosen(r)]
+            if points:
+                x, y = zip(*points)
+                axis.scatter(x, y, marker='|', s=size, color=color, label=label)
+        axis.set_yticks(range(len(cars)))
+        axis.set_yticklabels([f'car {car}' for car in cars])
+        axis.set_ylim(-0.7, len(cars) - 0.3)
+        axis.set_xlabel('time (s)')
+        axis.set_title('Per track: each true car\'s detections')
+        axis.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=8)
+        figure.tight_layout()
+        written['tracks_plot'] = directory / 'tracks_timeline.png'
+        figure.savefig(written['tracks_plot'], dpi=100)
+        plt.close(figure)
     return written
 
 

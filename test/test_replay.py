@@ -148,4 +148,4 @@ def test_the_demo_plays_a_stream_and_reports_per_track(tmp_path):
     assert cars and totals['frames_detected'] == summary['overall']['detections'] > 0
     assert totals['frames_estimated'] > 0 and totals['certificates'] is not None   # ~/certified was recorded
     assert all(car['track_ids'] for car in cars if car['frames_estimated'] >= 3)  # the tracker confirmed them
-    assert (output / 'report' / 'tracks.csv').exists()
+    assert (output / 'report' / 'tracks.csv').exists() and (output / 'report' / 'tracks_timeline.png').exists()

@@ -346,7 +346,9 @@ def main_unchecked(argv=None) -> int:
     print(f'Demo finished in {time.monotonic() - total_start:.0f} s.')
     print(f'Report:  {written["markdown"]}\nJSON:    {written["json"]}\nCSV:     {written["csv"]}'
           + (f' (per detection), {written["tracks_csv"]} (per car)' if 'tracks_csv' in written else ''))
-    print(f'Plots:   {written["errors_plot"]}\n         {written["latency_plot"]}\n         {written["certified_plot"]}')
+    plots = [written[name] for name in ('errors_plot', 'latency_plot', 'certified_plot', 'tracks_plot')
+             if name in written]
+    print('Plots:   ' + '\n         '.join(map(str, plots)))
     print(f'Bags:    {input_bag} (synthesized), {recorded_bag} (inputs, truth and node outputs)')
     return 0
 
