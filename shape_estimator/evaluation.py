@@ -605,7 +605,8 @@ def track_report(evaluation: Evaluation) -> dict | None:
         single_median = _median(f['single_shape_error'] for f in judged)
         fused[key] = {'cars': len(judged), 'fused_shape_error_median': fused_median,
                       'single_shape_error_median': single_median,
-                      'ratio': fused_median / single_median if fused_median is not None and single_median else None}
+                      'ratio': fused_median / single_median if fused_median is not None and single_median else None,
+                      'ratio_per_car_median': _median(f['ratio'] for f in judged)}
     totals = {
         'cars': len(cars), 'cars_detected': sum(c['frames_detected'] > 0 for c in cars),
         'cars_certified': sum(c['frames_certified'] > 0 for c in cars),
@@ -704,8 +705,9 @@ def track_lines(tracks: Mapping) -> list:
     """The per-track part of the Markdown summary: a paragraph of totals and a row per car."""
     totals, cars = tracks['totals'], tracks['cars']
     fused = '; '.join(f'after {key[:-1]} s {_format(f["fused_shape_error_median"])} against '
-                      f'{_format(f["single_shape_error_median"])} single-frame (ratio {_format(f["ratio"], 2)}, '
-                      f'{f["cars"]} cars)' for key, f in totals['fused'].items() if f['cars'])
+                      f'{_format(f["single_shape_error_median"])} single-frame (ratio {_format(f["ratio"], 2)}; '
+                      f'per car, median {_format(f["ratio_per_car_median"], 2)}; {f["cars"]} cars)'
+                      for key, f in totals['fused'].items() if f['cars'])
     certificates = totals['certificates']
     lines = ['## Per track', '',
              f'- **Cars**: {totals["cars"]} on the road in {totals["frames_on_road"]} car-frames, detected in '
@@ -727,7 +729,8 @@ def track_lines(tracks: Mapping) -> list:
              f'- **Rotation**: error median {_format(totals["rotation_error_deg"]["median"])}°, max '
              f'{_format(totals["rotation_error_deg"]["max"])}°; {totals["rotation_errors_over_30_deg"]} estimates '
              f'off by more than {CATASTROPHIC_DEG:g}°.',
-             f'- **Fused shape** (shape error, model units; medians over the cars seen that long): '
+             f'- **Fused shape** (shape error, model units; medians over the cars seen that long, and of each '
+             'car\'s fused / single ratio): '
              + (fused or 'no car was seen for 1 s with a fused shape') + '.',
              '',
              '| car | track ids | switches | on road | detected | estimated | certified | share | '

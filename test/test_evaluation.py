@@ -433,6 +433,7 @@ def assert_tracks_as_expected(tracks):
     fused_1s = expected_tracks()[0][0]['fused']['1s']
     assert got['fused']['1s']['cars'] == 1
     assert got['fused']['1s']['ratio'] == pytest.approx(fused_1s['fused_shape_error'] / fused_1s['single_shape_error'])
+    assert got['fused']['1s']['ratio_per_car_median'] == pytest.approx(got['fused']['1s']['ratio'])   # one car
 
 
 def test_per_track_figures_against_the_stream_written_by_hand(tmp_path):
