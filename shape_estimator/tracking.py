@@ -128,7 +128,7 @@ RELINEARIZE_BUDGET = 40
 POSTERIOR_CHAINS = 128
 POSTERIOR_SWEEPS = 8          # from the mode: 3 burn-in sweeps, 5 averaged
 POSTERIOR_BURN_IN = 3
-POSTERIOR_CONTINUED_SWEEPS = 5   # from the chains of the track's previous fusion: 1 burn-in sweep, 4 averaged
+POSTERIOR_CONTINUED_SWEEPS = 3   # from the chains of the track's previous fusion: 1 burn-in sweep, 2 averaged
 POSTERIOR_CONTINUED_BURN_IN = 1
 
 
