@@ -121,7 +121,7 @@ _INFEASIBLE = 1e12
 RIDGE = 1e-10
 # joint_fusion: Gauss-Newton rounds at most per fusion, how far (max |c_f - c|) a frame's model
 # may be linearized from the fused shape before it is re-linearized, and how many a track
-# re-linearizes per update at most; the posterior mean's Gibbs sampler.
+# re-linearizes per update at most (in all its rounds); the posterior mean's Gibbs sampler.
 FUSION_ROUNDS = 4
 RELINEARIZE_TOLERANCE = 1e-3
 RELINEARIZE_BUDGET = 40
@@ -522,7 +522,7 @@ def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: flo
     and the one shape c on the simplex, by Gauss-Newton with the poses eliminated: the simplex
     QP of the sum of the terms' models (each frame's Schur complement at its pose and the shape
     it was linearized at), then the terms with data whose shape is more than ``tolerance`` from
-    the QP's (largest first, at most ``budget`` a round; None: all) re-linearized there
+    the QP's (largest first, at most ``budget`` in all; None: no limit) re-linearized there
     (:func:`relinearize`), for up to ``rounds`` rounds or until none is. A term without data
     keeps its model. ``start``: where the QP starts. Then, with estimator 'mean', the mean of
     the posterior exp(-(model at the mode) / (2 sigma^2)) on the simplex
@@ -540,19 +540,31 @@ def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: flo
     mean = np.full(K, 1.0 / K)
     prior = fused_prior_weight(terms, K, shape_prior)
     forgetting = _forgetting(terms, half_life_s)
-    quadratic, linear = _models_sum(terms, forgetting, prior, mean)
+    information = np.array([term.information for term in terms])
+    at = np.array([term.coefficients for term in terms])
+    linearized = np.array([term.gradient for term in terms]) - np.einsum('fij,fj->fi', information, at)
+    has_data = np.array([term.has_data for term in terms])
+
+    def model():
+        return (prior * np.eye(K) + np.tensordot(forgetting, information, axes=1),
+                -prior * mean + forgetting @ linearized)
+    quadratic, linear = model()
     c = simplex_qp(quadratic, linear, start=start)
     count = 0
+    left = len(terms) if budget is None else int(budget)
     for _ in range(rounds):
-        distance = np.array([np.max(np.abs(term.coefficients - c)) if term.has_data else 0.0 for term in terms])
+        distance = np.where(has_data, np.max(np.abs(at - c), axis=1), 0.0)
         stale = np.flatnonzero(distance > tolerance)
-        if stale.size == 0:
+        if stale.size == 0 or left <= 0:
             break
-        stale = stale[np.argsort(-distance[stale], kind='stable')][:budget]
+        stale = stale[np.argsort(-distance[stale], kind='stable')][:left]
         for i, term in zip(stale, relinearize([terms[i] for i in stale], c, basis, image)):
             terms[i] = term
+            information[i], at[i] = term.information, term.coefficients
+            linearized[i] = term.gradient - term.information @ term.coefficients
         count += len(stale)
-        quadratic, linear = _models_sum(terms, forgetting, prior, mean)
+        left -= len(stale)
+        quadratic, linear = model()
         c = simplex_qp(quadratic, linear, start=c)
     mode = c
     noise_sq = pooled_noise_sq(terms, K)

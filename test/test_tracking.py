@@ -416,7 +416,7 @@ FUSED_TARGETS = [
         'fused 0.027 m after 1 s against single frames 0.025 m (up to 1 s) / 0.032 m (all); the mean shape is '
         '0.100 m off')),
     pytest.param('pass', 3, 5.0, marks=short_of_half(
-        'fused 0.019 m after 5 s against single frames 0.032 / 0.032 m (the car passes seen from one side)')),
+        'fused 0.018 m after 5 s against single frames 0.032 / 0.032 m (the car passes seen from one side)')),
     pytest.param('turn', 3, 1.0, marks=short_of_half(
         'fused 0.018 m after 1 s against single frames 0.034 / 0.032 m (the car drives away, seen from behind, '
         'for its first seconds)')),
@@ -633,3 +633,26 @@ def test_a_bad_frame_fades_and_leaves_the_window():
                                                                     shape_information=information,
                                                                     shape_gradient=np.zeros(K), **pose))
     assert not suspect.fused and suspect.status == ''
+
+
+def fused_table(trajectories=('pass', 'turn', 'stop_and_go'), seeds=range(10)):
+    """Print fused_over_a_stream for the streams with 5 s of the car (docs/tracking.md's figures)."""
+    ratios = {1.0: [], 5.0: []}
+    for trajectory in trajectories:
+        for seed in seeds:
+            try:
+                result = fused_over_a_stream(trajectory, seed)
+            except AssertionError:                        # the car is seen for less than 5 s
+                continue
+            print(f'{trajectory:12s} {seed}  ' + '  '.join(
+                f'{age:g} s: fused {fused:.3f} m, single {single:.3f} / {single_all:.3f} m ({fused / single:.2f})'
+                for age, (fused, single, single_all) in result.items()), flush=True)
+            for age, (fused, single, _) in result.items():
+                ratios[age].append(fused / single)
+    for age, values in ratios.items():
+        print(f'after {age:g} s: fused / single (up to then) median {np.median(values):.2f}, largest '
+              f'{np.max(values):.2f}, at most half on {sum(v <= 0.5 for v in values)} of {len(values)} streams')
+
+
+if __name__ == '__main__':                                  # PYTHONPATH=. python test/test_tracking.py
+    fused_table()
