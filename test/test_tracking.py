@@ -405,7 +405,7 @@ def short_of_half(measured: str):
         f'measured: {measured}; the frames see the car from nearly one direction, which leaves part of its shape '
         'traded against the poses: the fused shape is the posterior mean of the frames\' joint estimate '
         '(test_the_fused_shape_is_the_joint_estimate_of_the_frames), and the frames\' data cost at the true shape '
-        'is within the noise (5-12 px^2 over 11 unknowns) of its minimum; with the true poses the same frames '
+        'is within the noise (4-8 px^2 for 11 unknowns) of its minimum; with the true poses the same frames '
         'give 0.002-0.015 m: the target is not reached on this stream'))
 
 
