@@ -45,10 +45,14 @@ COLLINEAR_BASIS = 1e-2
 # 'select': from the carried dual when its starting penalty is below WARM_START_RATIO times the
 # trivial certificate's (both starts' penalties cost one spectrum each, counted in the budget),
 # else from the trivial certificate; 'warm': from the carried dual whenever there is one;
-# 'shipped': always from the trivial certificate; 'split': the start of lower penalty with half
-# the budget, then, when that did not certify, the other with the rest.
+# 'shipped': always from the trivial certificate; 'split': the start 'select' would take with
+# half the budget, then, when that did not certify, the other with the rest. Measured on
+# perspective car streams (bench/bench_stream_certificates.py, docs/certificate.md): at 300
+# spectra 'select' with ratio 1 certified 27 of 64 frames of turning cars, 'warm' 24, the
+# trivial certificate 23, 'select' with ratio 0.2 (which almost never took the warm start
+# there) 23; 'split' certified fewer than either start alone (half the budget is too little).
 DUAL_START_RULES = ('select', 'warm', 'shipped', 'split')
-WARM_START_RATIO = 0.2
+WARM_START_RATIO = 1.0
 
 
 def basis_condition(basis: np.ndarray) -> float:

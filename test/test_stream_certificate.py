@@ -256,3 +256,34 @@ def test_dual_states_are_bounded_and_keep_the_recent_keys(car_estimates):
     for key in ('x', 'y', 'z'):
         assert pipeline.process_detection(certify_detection(item, estimate, key)).ok
     assert len(solver.dual_states) == 2 and 'x' not in solver.dual_states
+
+
+def test_warm_starts_certify_more_of_a_turning_car_than_the_shipped_start():
+    """The first 12 frames of a car turning at 10 Hz (1 px, no outliers; the stream of
+    bench_stream_certificates' turn / 10 Hz / 0 %), certified in sequence within 300 spectra:
+    measured, the trivial certificate certifies frames 6-11 (6), the rule (ShapeStar's default
+    'select') also frame 4, two frames after the search first comes within the gap (7). The bounds
+    themselves are checked in the tests above."""
+    seed = int(np.random.SeedSequence([16, 1, 10, 0]).generate_state(1)[0] & 0x7FFFFFFF)
+    config = StreamConfig(trajectory='turn', rate_hz=10.0, outlier_rate=0.0, duration_s=1.3, cars=1,
+                          camera='perspective', noise_px=1.0, missing_rate=0.0, outlier_region='image')
+    stream = generate_stream(CAR, config, seed)
+    solver = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=config.intrinsics, certify_evaluations=0,
+                              sdp_fallback=False)
+    car = stream.frames[0].detections[0].track_id
+    frames = [(d, solver.solve(d.keypoints, d.weights)) for f in stream.frames for d in f.detections
+              if d.track_id == car][:12]
+    assert len(frames) == 12
+    certified = {}
+    for rule in ('shipped', 'select'):
+        certifier = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=config.intrinsics,
+                                     certify_evaluations=300, sdp_fallback=False, dual_start_rule=rule)
+        state, marks = None, []
+        for item, estimate in frames:
+            found, new_state = certifier.certify_estimate(item.keypoints, item.weights, estimate, state)
+            state = new_state or state
+            marks.append(bool(found.weak.certificate.certified))
+        certified[rule] = marks
+    shipped, select = sum(certified['shipped']), sum(certified['select'])
+    assert shipped >= 5 and select >= shipped + 1, certified
+    assert certified['select'].index(True) < certified['shipped'].index(True), certified
