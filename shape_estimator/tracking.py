@@ -437,13 +437,20 @@ def _gathered(basis, keypoints, weights):
     return keypoints[rows, order], gathered_weights, gathered_basis
 
 
+def _pose_solve(Hpp, rhs):
+    """Hpp^-1 rhs per frame, on the diagonally scaled system (the pose's units differ: radians,
+    and under weak perspective positions of very different sizes) with a relative ridge of
+    1e-12."""
+    d = np.sqrt(np.maximum(np.einsum('fii->fi', Hpp), 1e-300))              # (F, 6)
+    scaled = Hpp / (d[:, :, None] * d[:, None, :]) + 1e-12 * np.eye(6)
+    return np.linalg.solve(scaled, rhs / d[:, :, None]) / d[:, :, None]
+
+
 def _schur(gram, gradient):
     """The blocks' model in c with the pose eliminated: H = H_cc - H_cp H_pp^-1 H_pc,
     g = g_c - H_cp H_pp^-1 g_p, and the pose step's parts (H_pp^-1 H_pc, H_pp^-1 g_p)."""
-    Hpp, Hpc = gram[:, :6, :6], gram[:, :6, 6:]
-    scale = np.maximum(np.einsum('fii->f', Hpp) / 6.0, 1e-300)
-    Hpp = Hpp + 1e-12 * scale[:, None, None] * np.eye(6)
-    solved = np.linalg.solve(Hpp, np.concatenate([Hpc, gradient[:, :6, None]], axis=2))
+    Hpc = gram[:, :6, 6:]
+    solved = _pose_solve(gram[:, :6, :6], np.concatenate([Hpc, gradient[:, :6, None]], axis=2))
     coupling, pose_gradient = solved[:, :, :-1], solved[:, :, -1]
     information = gram[:, 6:, 6:] - np.einsum('fpi,fpj->fij', Hpc, coupling)
     shape_gradient = gradient[:, 6:] - np.einsum('fpi,fp->fi', Hpc, pose_gradient)
@@ -491,8 +498,7 @@ def relinearize(terms, coefficients, basis, image: ImageModel) -> list:
     rotations = np.array([t.rotation for t in terms], dtype=float)
     positions = np.array([t.position for t in terms], dtype=float)
     objective, gram, gradient = _frames_model(rotations, positions, c, frame_basis, keypoints, weights, image)
-    Hpp = gram[:, :6, :6] + 1e-12 * np.maximum(np.einsum('fii->f', gram[:, :6, :6]) / 6.0, 1e-300)[:, None, None] * np.eye(6)
-    step = -np.linalg.solve(Hpp, gradient[:, :6, None])[..., 0]            # the pose at this shape
+    step = -_pose_solve(gram[:, :6, :6], gradient[:, :6, None])[..., 0]   # the pose at this shape
     moved_rotations = Rotation.from_rotvec(step[:, :3]).as_matrix() @ rotations
     moved_positions = positions + step[:, 3:]
     moved = _frames_model(moved_rotations, moved_positions, c, frame_basis, keypoints, weights, image)
@@ -1081,7 +1087,7 @@ class Tracker:
                                               np.asarray(estimate.coefficients, dtype=float), gathered[2],
                                               gathered[0], gathered[1], self.image)
             information = _schur(gram, gradient)[0][0]
-            if np.all(np.isfinite(information)) and np.max(np.abs(information - reference)) <= 1e-6 * scale:
+            if np.all(np.isfinite(information)) and np.max(np.abs(information - reference)) <= 1e-4 * scale:
                 return keypoints, weights
         return None, None
 

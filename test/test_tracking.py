@@ -498,6 +498,37 @@ def test_the_fused_shape_is_the_joint_estimate_of_the_frames():
     assert errors[1] < errors[0] and errors[1] < 0.5 * errors[2], errors
 
 
+def test_the_track_re_derives_each_frames_model_from_its_keypoints():
+    """What the fusion re-linearizes: each fused frame's keypoints and inlier weights, as the
+    solver weighed them (1, or the scores), reproduce the frame's own model; under weak
+    perspective as through the pinhole."""
+    from shape_estimator.tracking import relinearize
+    for camera, intrinsics in (('perspective', INTRINSICS), ('weak', None)):
+        stream = generate_stream(CAR, StreamConfig(trajectory='turn', cars=1, duration_s=1.0, rate_hz=10.0,
+                                                   outlier_rate=0.2, noise_px=1.0, camera=camera), seed=2)
+        solver = shipped_solver(intrinsics)
+        tracker = Tracker('car', CAR, intrinsics)
+        for frame in stream.frames[:6]:
+            item = frame.detections[0]
+            scores = np.where(item.weights > 0, 0.5 + 0.5 * (np.arange(len(item.weights)) % 2), 0.0)
+            weights = scores if frame.index % 2 else item.weights            # the solver weighed by score
+            (_, track), = tracker.associate(stamp_ns(frame), [Detection.create('car', item.keypoints, scores, 0)])
+            estimate = solver.solve(np.where(weights[:, None] > 0, item.keypoints, 0.0), weights,
+                                    hypotheses=[h for h in [track.prediction(stamp_ns(frame))] if h is not None])
+            tracker.update(track, stamp_ns(frame), estimate)
+            term = track.terms[-1]
+            assert term.has_data, camera
+            np.testing.assert_array_equal(term.weights, np.where(estimate.weak.inliers, weights, 0.0))
+            # at the estimate's pose and shape (the pose takes one more Gauss-Newton step, a few tenths
+            # of a degree): its own model (the term itself is re-linearized at the fused shape by now)
+            from dataclasses import replace
+            own = replace(term, rotation=estimate.rotation, position=estimate.position)
+            again, = relinearize([own], estimate.coefficients, CAR.shapes, tracker.image)
+            scale = np.max(np.abs(estimate.shape_information))
+            assert np.max(np.abs(again.information - estimate.shape_information)) < 1e-3 * scale
+        assert len(track.terms) == 6
+
+
 # ---------------------------------------------------------------------------- fusion
 def kkt_violation(Q, b, c) -> float:
     """How far c is from the KKT conditions of min c^T Q c + 2 b^T c on the simplex."""
