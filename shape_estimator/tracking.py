@@ -489,7 +489,9 @@ def _models_sum(terms, forgetting, prior, mean):
 def relinearize(terms, coefficients, basis, image: ImageModel) -> list:
     """The terms (with data) re-linearized at ``coefficients``: each frame's pose moved by the
     Gauss-Newton step of its data term at that shape (kept where the step does not lower the
-    frame's cost), its Schur-complement model (information, gradient) taken there."""
+    frame's cost), its Schur-complement model (information, gradient) taken there and its
+    residual_sq the frame's data term there (so that the noise level pooled over the track,
+    whose redundancy counts one shape, is that of the residuals of one shape)."""
     terms = list(terms)
     if not terms:
         return []
@@ -503,6 +505,7 @@ def relinearize(terms, coefficients, basis, image: ImageModel) -> list:
     moved_positions = positions + step[:, 3:]
     moved = _frames_model(moved_rotations, moved_positions, c, frame_basis, keypoints, weights, image)
     better = moved[0] <= objective
+    objective = np.where(better, moved[0], objective)
     rotations = np.where(better[:, None, None], moved_rotations, rotations)
     positions = np.where(better[:, None], moved_positions, positions)
     gram = np.where(better[:, None, None], moved[1], gram)
@@ -514,7 +517,8 @@ def relinearize(terms, coefficients, basis, image: ImageModel) -> list:
             out.append(term)
             continue
         out.append(replace(term, coefficients=c.copy(), information=information[i], gradient=shape_gradient[i],
-                           rotation=rotations[i], position=positions[i]))
+                           rotation=rotations[i], position=positions[i],
+                           residual_sq=float(objective[i]) if np.isfinite(objective[i]) else term.residual_sq))
     return out
 
 

@@ -413,21 +413,21 @@ def short_of_half(measured: str):
 # the median single-frame error of the frames up to that age / of all 51).
 FUSED_TARGETS = [
     pytest.param('pass', 3, 1.0, marks=short_of_half(
-        'fused 0.027 m after 1 s against single frames 0.025 m (up to 1 s) / 0.032 m (all); the mean shape is '
+        'fused 0.028 m after 1 s against single frames 0.025 m (up to 1 s) / 0.032 m (all); the mean shape is '
         '0.100 m off')),
     pytest.param('pass', 3, 5.0, marks=short_of_half(
-        'fused 0.018 m after 5 s against single frames 0.032 / 0.032 m (the car passes seen from one side)')),
+        'fused 0.019 m after 5 s against single frames 0.032 / 0.032 m (the car passes seen from one side)')),
     pytest.param('turn', 3, 1.0, marks=short_of_half(
-        'fused 0.018 m after 1 s against single frames 0.034 / 0.032 m (the car drives away, seen from behind, '
+        'fused 0.019 m after 1 s against single frames 0.034 / 0.032 m (the car drives away, seen from behind, '
         'for its first seconds)')),
     ('turn', 3, 5.0),            # 0.003 m against 0.032 / 0.032 m
     pytest.param('stop_and_go', 3, 1.0, marks=short_of_half(
-        'fused 0.042 m after 1 s against single frames 0.036 / 0.035 m (the car waits at 15 m, seen from behind, '
+        'fused 0.041 m after 1 s against single frames 0.036 / 0.035 m (the car waits at 15 m, seen from behind, '
         '10 inliers a frame; the mean shape is 0.038 m off)')),
     pytest.param('stop_and_go', 3, 5.0, marks=short_of_half(
         'fused 0.029 m after 5 s against single frames 0.035 / 0.035 m (as after 1 s, then driving off still '
         'seen from behind)')),
-    ('pass', 1, 1.0),            # 0.007 m against 0.015 / 0.028 m
+    ('pass', 1, 1.0),            # 0.007 m against 0.015 / 0.028 m (0.48 of it)
     ('pass', 1, 5.0),            # 0.008 m against 0.028 / 0.028 m
 ]
 
@@ -443,7 +443,7 @@ def test_fused_shape_error_after_1_and_5_s_is_at_most_half_the_single_frame_medi
                                               ('stop_and_go', 0), ('pass', 1)])
 def test_the_fused_shape_is_never_far_worse_than_the_single_frames(trajectory, seed):
     # Where the target is not met, the fused shape is still about as good as a single frame
-    # (measured: at most 1.22 times the better of the two medians, stop_and_go seed 3 after 1 s;
+    # (measured: at most 1.19 times the better of the two medians, stop_and_go seed 3 after 1 s;
     # before the frames were re-linearized at the fused shape, 1.77 times, pass seed 3).
     for age, (fused, single, single_all) in fused_over_a_stream(trajectory, seed).items():
         assert fused <= 1.5 * min(single, single_all), (age, fused, single, single_all)
@@ -491,7 +491,7 @@ def test_the_fused_shape_is_the_joint_estimate_of_the_frames():
     long_run = simplex_posterior_mean(result.quadratic, result.linear, result.noise_sq, result.mode, chains=256,
                                       sweeps=200, burn_in=20, seed=11)
     assert shape_error(track.fused_coefficients, long_run, CAR.shapes) < 0.003
-    # Measured: mode 0.040 m from the truth, SLSQP 0.040 m, posterior mean 0.027 m, the frames'
+    # Measured: mode 0.040 m from the truth, SLSQP 0.040 m, posterior mean 0.028 m, the frames'
     # median 0.025 m, the mean shape 0.100 m (the frames see one side of the car: the mode
     # puts the shape on a face of the simplex that the data cannot tell from the truth).
     errors = [shape_error(c, car.metric_coefficients, CAR.shapes) for c in (mode, track.fused_coefficients, mean)]
