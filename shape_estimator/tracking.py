@@ -626,8 +626,9 @@ def simplex_posterior_mean(quadratic, linear, noise_sq: float, start, chains: in
     b = np.asarray(linear, dtype=float)
     K = len(b)
     start = np.asarray(start, dtype=float)
-    if K == 1:
-        return np.ones(1)
+    if K == 1 or sweeps <= burn_in:
+        point = np.ones(1) if K == 1 else (start if start.ndim == 1 else start.mean(axis=0)).copy()
+        return (point, None) if return_chains else point
     U = _simplex_basis(K)
     centre = np.full(K, 1.0 / K)
     A = U.T @ Q @ U / noise_sq
@@ -681,17 +682,19 @@ def _simplex_basis(count: int) -> np.ndarray:
 def fuse_shape(terms, num_shapes: int, half_life_s: float = np.inf, start=None,
                shape_prior: float | None = None, basis=None, image: ImageModel | None = None,
                estimator: str = 'mode') -> np.ndarray | None:
-    """The fused coefficients of FusionTerms, None without terms. Without ``basis`` (or
-    without terms that carry their data) and with estimator 'mode': the minimum of the terms'
-    models plus the prior once (the prior's weight from :func:`fused_prior_weight`), the
-    simplex QP; otherwise :func:`joint_fusion`'s coefficients."""
+    """The fused coefficients of FusionTerms, None without terms. With ``basis``:
+    :func:`joint_fusion`'s coefficients (the terms with data re-linearized). Without: the
+    terms' models as they are plus the prior once (its weight from :func:`fused_prior_weight`),
+    their minimum on the simplex (estimator 'mode', the QP) or their posterior mean there
+    ('mean')."""
     terms = list(terms)
     if not terms:
         return None
     if basis is not None:
         return joint_fusion(terms, basis, image, half_life_s, start, shape_prior, estimator=estimator).coefficients
     prior = fused_prior_weight(terms, num_shapes, shape_prior)
-    quadratic, linear = _models_sum(terms, _forgetting(terms, half_life_s), prior, np.full(num_shapes, 1.0 / num_shapes))
+    mean = np.full(num_shapes, 1.0 / num_shapes)
+    quadratic, linear = _models_sum(terms, _forgetting(terms, half_life_s), prior, mean)
     c = simplex_qp(quadratic, linear, start=start)
     if estimator == 'mean':
         noise_sq = pooled_noise_sq(terms, num_shapes)
