@@ -54,11 +54,10 @@ from msg_adapters.keypoints import INPUT_TYPES, frame_from_message, message_type
 from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import DetectionError
 from shape_estimator.parallel import PipelineBuildError, PipelineSpec, ProcessPool, WorkerDied, limit_blas_threads
-from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, DetectionResult, EstimationPipeline,
-                                      FrameResult, PipelineConfig, load_models)
+from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, CertifyRequest, DetectionResult,
+                                      EstimationPipeline, FrameResult, PipelineConfig, load_models)
 from shape_estimator.problem import ProblemError
 from shape_estimator.solvers import SOLVERS
-from shape_estimator.perspective import Hypothesis
 from shape_estimator.tracking import CONFIRMED, TrackerConfig, Trackers
 
 NODE_NAME = 'shape_estimator'
@@ -133,10 +132,11 @@ PARAMETERS = {
                        'fused over the track, the track\'s prediction is an extra start for the solver, '
                        'and an estimate far from it is published as WARN.', True),
     'background_certify_evaluations': _integer(
-        'Certificates beside the estimates: with tracking, the newest frame of each track (the track '
-        'certified longest ago first) is solved again in one low-priority process with this certificate '
-        'search budget, its estimate as the first start, and published on ~/certified with that frame\'s '
-        'stamp and track id; one job per track at most, nothing waits for it. 0 = off.', 0, 100000, 0, True),
+        'Certificates beside the estimates: with tracking, the published estimate of the newest frame of '
+        'each track (the track certified longest ago first) is certified in one low-priority process with '
+        'this certificate search budget (spectra), warm-started from the track\'s previous certificate, and '
+        'published on ~/certified with that frame\'s stamp and track id; one job per track at most, nothing '
+        'waits for it. 0 = off.', 0, 100000, 0, True),
     'track_persistent_ids': _plain('The input\'s detection ids (PointCloud2 field detection) persist '
                                    'across frames: associate by them instead of by keypoint distance.', False),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
@@ -758,9 +758,10 @@ class EstimatorCore:
         with self._certify_lock:
             for detection, estimated in zip(pending.frame.detections, result.results):
                 if estimated.ok and estimated.track_id and estimated.camera is not None:
-                    camera = estimated.camera
-                    start = Hypothesis('published estimate', camera.rotation, camera.position, camera.coefficients)
-                    job = dataclasses.replace(detection, hints=(start,))
+                    # The published estimate itself is certified (no new solve), warm-started from
+                    # the dual of the track's previous certificate (CertifyRequest.key).
+                    request = CertifyRequest(estimated.camera, key=str(estimated.track_id))
+                    job = dataclasses.replace(detection, hints=(), certify=request)
                     self._certify_jobs[estimated.track_id] = (pending, job, spec)
         self._dispatch_certificate()
 
