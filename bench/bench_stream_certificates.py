@@ -33,6 +33,7 @@ and >= 50 % of frames at 10 Hz).
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/bench_stream_certificates.py [--quick]
         [--frames 8] [--budgets 150,300] [--rules shipped,warm,select,select@0.2] [--schedule-s 3]
+        [--trajectories pass,turn,stop_and_go] [--json PATH]
 
 Writes bench/results/stream_certificates.json (--quick: stream_certificates_quick.json).
 """
@@ -226,6 +227,7 @@ def main(argv=None) -> int:
                         help=f'seconds of each stream in the scheduled pass (default {DEFAULT_SCHEDULE_S:g}; 0: skip)')
     parser.add_argument('--schedule-budget', type=int, default=150)
     parser.add_argument('--schedule-rules', default='shipped,select')
+    parser.add_argument('--trajectories', default=','.join(TRAJECTORIES), help='comma-separated subset')
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED)
     parser.add_argument('--quick', action='store_true',
                         help=f'{QUICK_FRAMES} estimates per stream, {QUICK_SCHEDULE_S:g} s scheduled')
@@ -237,6 +239,9 @@ def main(argv=None) -> int:
     budgets = parse_list(args.budgets, int, 'budgets')
     rules = parse_list(args.rules, str, 'rules')
     schedule_rules = parse_list(args.schedule_rules, str, 'schedule-rules')
+    trajectories = parse_list(args.trajectories, str, 'trajectories')
+    if any(t not in TRAJECTORIES for t in trajectories):
+        raise SystemExit(f'--trajectories: choose from {", ".join(TRAJECTORIES)}')
     unknown = [r for r in rules + schedule_rules if r.partition('@')[0] not in DUAL_START_RULES]
     if unknown:
         raise SystemExit(f'unknown rules {unknown}; choose from {DUAL_START_RULES}')
@@ -253,7 +258,7 @@ def main(argv=None) -> int:
     pipeline = EstimationPipeline(models, config)
     duration_s = max(schedule_s, frames / min(RATES_HZ)) + 0.5
     streams = []
-    for trajectory in TRAJECTORIES:
+    for trajectory in trajectories:
         for rate in RATES_HZ:
             for outliers in OUTLIER_RATES:
                 stream = draw(model, trajectory, rate, outliers, args.seed, duration_s)
@@ -264,7 +269,7 @@ def main(argv=None) -> int:
     records = per_frame(streams, models, config, rules, budgets, frames)
     groups = ([(f'{rate:g} Hz, {outliers:.0%}', lambda r, a=rate, b=outliers: r['rate_hz'] == a and r['outliers'] == b)
                for rate in RATES_HZ for outliers in OUTLIER_RATES]
-              + [(trajectory, lambda r, a=trajectory: r['trajectory'] == a) for trajectory in TRAJECTORIES]
+              + [(trajectory, lambda r, a=trajectory: r['trajectory'] == a) for trajectory in trajectories]
               + [(f'<= {FEW_INLIERS} inliers', lambda r: r.get('inliers', 0) <= FEW_INLIERS),
                  (f'> {FEW_INLIERS} inliers', lambda r: r.get('inliers', 0) > FEW_INLIERS), ('all', lambda r: True)])
     table = {}

@@ -48,9 +48,9 @@ COLLINEAR_BASIS = 1e-2
 # 'shipped': always from the trivial certificate; 'split': the start 'select' would take with
 # half the budget, then, when that did not certify, the other with the rest. Measured on
 # perspective car streams (bench/bench_stream_certificates.py, docs/certificate.md): at 300
-# spectra 'select' with ratio 1 certified 27 of 64 frames of turning cars, 'warm' 24, the
-# trivial certificate 23, 'select' with ratio 0.2 (which almost never took the warm start
-# there) 23; 'split' certified fewer than either start alone (half the budget is too little).
+# spectra 'select' with ratio 1 certified 28 of 64 frames of turning cars, 'warm' 25, the
+# trivial certificate 24, 'select' with ratio 0.2 (which almost never took the warm start
+# there) 24; 'split' certified fewer than either start alone (half the budget is too little).
 DUAL_START_RULES = ('select', 'warm', 'shipped', 'split')
 WARM_START_RATIO = 1.0
 
