@@ -34,17 +34,23 @@ def _shape(problem: NormalizedProblem, coefficients) -> np.ndarray:
 def solve_coefficients(problem: NormalizedProblem, rotation, upper=np.inf) -> np.ndarray:
     """argmin over 0 <= c <= upper of f_n(c, R) for fixed R: a bounded least squares (NNLS).
 
-    The lasso term is folded in by completing the square: with A^T A = L L^T,
-    ||A c - b||^2 + alpha . c = ||L^T c - L^{-1} (A^T b - alpha / 2)||^2 + const.
+    The lasso term and the shape prior are folded in by completing the square: with
+    A^T A + Lambda = L L^T,
+    ||A c - b||^2 + alpha . c + (c - m)^T Lambda (c - m)
+        = ||L^T c - L^{-1} (A^T b + Lambda m - alpha / 2)||^2 + const.
     """
     sqrt_w = np.sqrt(problem.weights)[:, None]
     columns = np.einsum('knd,ed->kne', problem.basis, problem.projection @ rotation)   # (K, N, 2)
     A = (columns * sqrt_w[None]).reshape(problem.num_shapes, -1).T
     b = (problem.keypoints * sqrt_w).ravel()
     gram = A.T @ A
+    linear = A.T @ b - problem.alpha / 2.0
+    if problem.prior_weight is not None:
+        gram += np.diag(problem.prior_weight)
+        linear += problem.prior_weight * problem.prior_mean
     gram += np.eye(len(gram)) * (1e-12 * np.trace(gram) / len(gram) + 1e-300)
     chol = np.linalg.cholesky(gram)
-    target = np.linalg.solve(chol, A.T @ b - problem.alpha / 2.0)
+    target = np.linalg.solve(chol, linear)
     upper_bounds = np.broadcast_to(np.asarray(upper, float), (problem.num_shapes,))
     return lsq_linear(chol.T, target, bounds=(np.zeros(problem.num_shapes), upper_bounds),
                       method='bvls').x
@@ -100,13 +106,21 @@ def projection_jacobian(basis, rotated, projection, rotation) -> np.ndarray:
 
 def _jacobian(problem: NormalizedProblem, coefficients, rotation):
     """Weighted residuals e_i = sqrt(w_i) (z_i - Pi R S_i) and their Jacobian in (omega, c),
-    for the perturbation R <- exp([omega]_x) R."""
+    for the perturbation R <- exp([omega]_x) R; with a shape prior, its K residuals
+    sqrt(lambda_k) (c_k - m_k) after them."""
     sqrt_w = np.sqrt(problem.weights)
     Pi = problem.projection
+    K = problem.num_shapes
     rotated = _shape(problem, coefficients) @ rotation.T                     # (N, 3): R S_i
-    residuals = (problem.keypoints - rotated @ Pi.T) * sqrt_w[:, None]
-    jac = projection_jacobian(problem.basis, rotated, Pi, rotation) * sqrt_w[:, None, None]
-    return residuals.ravel(), jac.reshape(-1, 3 + problem.num_shapes)
+    residuals = ((problem.keypoints - rotated @ Pi.T) * sqrt_w[:, None]).ravel()
+    jac = (projection_jacobian(problem.basis, rotated, Pi, rotation) * sqrt_w[:, None, None]).reshape(-1, 3 + K)
+    if problem.prior_weight is not None:
+        sqrt_lam = np.sqrt(problem.prior_weight)
+        prior_jac = np.zeros((K, 3 + K))
+        prior_jac[:, 3:] = np.diag(sqrt_lam)
+        residuals = np.concatenate([residuals, sqrt_lam * (np.asarray(coefficients, float) - problem.prior_mean)])
+        jac = np.vstack([jac, prior_jac])
+    return residuals, jac
 
 
 def box_quadratic_minimum(gram, gradient, lower, upper):

@@ -777,11 +777,19 @@ class CameraShapeSharp:
                     f'(cost {min(rivals):.4g} against {best.cost:.4g} px^2)')
         return ''
 
-    def _weak_form(self, problem: ShapeProblem, rotation, position, coefficients, inliers, source: str):
+    def _weak_form(self, problem: ShapeProblem, rotation, position, coefficients, inliers, source: str,
+                   prior_weight: float = 0.0):
         """The estimate's weak-perspective problem and form (step 3): eq. (11) on the inliers'
-        keypoints corrected to weak perspective by the estimate's depths, and the estimate in it
+        keypoints corrected to weak perspective by the estimate's depths, with the shape prior the
+        estimate was fitted with (``prior_weight`` ||c - 1/K||^2, pixels^2; in the weak
+        coefficients w = s c it is prior_weight / s^2 ||w - s / K||^2), and the estimate in it
         (rotation, translation in pixels, coefficients s c), not yet certified. Returns
-        (weak problem, weak Estimate, scale s, translation)."""
+        (weak problem, weak Estimate, scale s, translation).
+
+        The prior is what makes the car certifiable: without it eq. (11) is nearly flat along
+        the exemplars' differences (about 20 keypoints for 12 nearly collinear shapes), and the
+        dual certificate search certified almost no perspective car frame within 150 spectra;
+        with it, 95-100 % of them in about 20 (docs/certificate.md)."""
         camera = self.image
         shape = metric_shape(self.basis, coefficients)
         corrected, reference_depth = weak_perspective_keypoints(rotation, position, shape, problem.keypoints,
@@ -791,8 +799,10 @@ class CameraShapeSharp:
         translation = np.array([intrinsics.fx * position[0] / reference_depth + intrinsics.cx,
                                 intrinsics.fy * position[1] / reference_depth + intrinsics.cy])
         weak_coefficients = scale * np.asarray(coefficients, float)
+        num_shapes = self.basis.shape[0]
         weak_problem = ShapeProblem(corrected, self.basis, np.where(inliers, problem.weights, 0.0),
-                                    problem.alpha, self.sx, self.sy)
+                                    problem.alpha, self.sx, self.sy, prior_weight=float(prior_weight) / scale ** 2,
+                                    prior_mean=np.full(num_shapes, scale / num_shapes))
         objective = weak_problem.objective(rotation, translation, weak_coefficients)
         weak = Estimate(rotation=np.asarray(rotation, float), translation=translation, coefficients=weak_coefficients,
                         objective=objective, certificate=Certificate.none(''), solver=self.name,
@@ -804,7 +814,7 @@ class CameraShapeSharp:
         fit, inliers = best.fit, best.inliers
         shape = metric_shape(self.basis, fit.coefficients)
         weak_problem, weak, scale, translation = self._weak_form(problem, fit.rotation, fit.position,
-                                                                 fit.coefficients, inliers, best.source)
+                                                                 fit.coefficients, inliers, best.source, prior_weight)
         intrinsics = camera.intrinsics
         rms = float(np.sqrt(np.mean(fit.residual_norms_sq()[inliers]))) if np.any(inliers) else float('inf')
         certified, _ = self._certified(weak_problem, weak)
@@ -836,7 +846,8 @@ class CameraShapeSharp:
         problem = ShapeProblem.create(keypoints, self.basis, weights, self.alpha, self.sx, self.sy)
         inliers = np.asarray(estimate.weak.inliers, dtype=bool) & (problem.weights > 0)
         weak_problem, weak, _, _ = self._weak_form(problem, estimate.rotation, estimate.position,
-                                                   estimate.coefficients, inliers, estimate.weak.inner_solver)
+                                                   estimate.coefficients, inliers, estimate.weak.inner_solver,
+                                                   estimate.prior_weight)
         certified, state = self._certified(weak_problem, weak, dual_state)
         return replace(estimate, weak=replace(certified, solve_time_s=time.perf_counter() - start)), state
 
@@ -862,15 +873,16 @@ class CameraShapeSharp:
         bound = solved.certificate
         inliers = int(np.count_nonzero(weak_problem.weights > 0))
         apart = rotation_angle_deg(solved.rotation, weak.rotation)
+        problem_name = 'eq. (11) with the shape prior' if weak_problem.prior_weight > 0 else 'eq. (11)'
         if bound.certified and apart <= CERTIFIED_ROTATION_DEG:
-            reason = (f'certified: the global optimum of eq. (11) on the {inliers} inliers corrected to weak '
+            reason = (f'certified: the global optimum of {problem_name} on the {inliers} inliers corrected to weak '
                       f'perspective (relative gap {bound.relative_gap:.2g}) is {apart:.2f} deg from this rotation')
             return replace(solved, certificate=replace(bound, reason=reason), solver=self.name,
                            inliers=weak.inliers, weights=weak.weights, inner_solver=weak.inner_solver), state
         zero = np.zeros_like(weak.coefficients)
         reference = weak_problem.objective(weak.rotation, weak_problem.optimal_translation(weak.rotation, zero), zero)
         gap = relative_gap(weak.objective, bound.lower_bound, reference)
-        why = (f'the certified optimum of eq. (11) on the corrected inliers is {apart:.1f} deg away'
-               if bound.certified else f'eq. (11) on the corrected inliers: {bound.reason}')
+        why = (f'the certified optimum of {problem_name} on the corrected inliers is {apart:.1f} deg away'
+               if bound.certified else f'{problem_name} on the corrected inliers: {bound.reason}')
         return replace(weak, certificate=replace(bound, certified=False, relative_gap=gap,
                                                  reason=f'not certified: {why}')), state

@@ -6,7 +6,12 @@ The caller's problem is eq. (11) of Yang & Carlone (2020):
     min_{c >= 0, t, R in SO(3)}  sum_i w_i || z_i - Pi R (sum_k c_k B_ki) - t ||^2 + alpha sum_k c_k
 
 with keypoints z_i in pixels, weights w_i >= 0 (0 = missing), basis shapes B_k (K x N x 3)
-and the weak-perspective projection Pi = [[s_x, 0, 0], [0, s_y, 0]] (eq. (10)).
+and the weak-perspective projection Pi = [[s_x, 0, 0], [0, s_y, 0]] (eq. (10)); optionally
+plus a shape prior lambda ||c - c_bar||^2 (a ridge toward a mean shape: the prior that the
+camera pipeline fits its estimates with, so that what is certified is the problem it solves).
+The prior is a quadratic in c, so the order-2 moment relaxation represents it exactly
+(relaxation.py), and it makes the problem strictly convex in the coefficients, which the
+nearly collinear exemplar bases are not.
 """
 from __future__ import annotations
 
@@ -90,6 +95,8 @@ class ShapeProblem:
     alpha: float = 0.0             # lasso weight of eq. (11)
     sx: float = 1.0                # weak-perspective scales of eq. (10)
     sy: float = 1.0
+    prior_weight: float = 0.0      # lambda of the shape prior lambda ||c - prior_mean||^2 (0: none)
+    prior_mean: np.ndarray | None = None   # (K,) c_bar, caller units; None: 0
 
     @property
     def num_shapes(self) -> int:
@@ -104,9 +111,20 @@ class ShapeProblem:
         """Pi of eq. (10), 2 x 3."""
         return np.array([[self.sx, 0.0, 0.0], [0.0, self.sy, 0.0]])
 
+    @property
+    def prior_centre(self) -> np.ndarray:
+        """c_bar of the shape prior, (K,)."""
+        return np.zeros(self.num_shapes) if self.prior_mean is None else np.asarray(self.prior_mean, float)
+
+    def prior(self, coefficients) -> float:
+        """lambda ||c - c_bar||^2."""
+        if self.prior_weight == 0.0:
+            return 0.0
+        return float(self.prior_weight * np.sum((np.asarray(coefficients, float) - self.prior_centre) ** 2))
+
     @classmethod
     def create(cls, keypoints, basis, weights=None, alpha: float = 0.0,
-               sx: float = 1.0, sy: float = 1.0) -> 'ShapeProblem':
+               sx: float = 1.0, sy: float = 1.0, prior_weight: float = 0.0, prior_mean=None) -> 'ShapeProblem':
         basis = validate_basis(basis)
         num_shapes, num_points, _ = basis.shape
         keypoints = _finite_array(keypoints, 'keypoints', 2)
@@ -132,7 +150,17 @@ class ShapeProblem:
         if spread <= 1e-9 * max(1.0, float(np.max(np.abs(visible_points)))):
             raise ProblemError('keypoints', 'all visible keypoints are at one point')
         alpha, sx, sy = validate_parameters(alpha, sx, sy)
-        return cls(keypoints, basis, weights, alpha, sx, sy)
+        try:
+            prior_weight = float(prior_weight)
+        except (TypeError, ValueError):
+            raise ProblemError('prior_weight', f'must be a number, got {prior_weight!r}') from None
+        if not (np.isfinite(prior_weight) and prior_weight >= 0):
+            raise ProblemError('prior_weight', f'must be finite and >= 0, got {prior_weight}')
+        if prior_mean is not None:
+            prior_mean = _finite_array(prior_mean, 'prior_mean', 1)
+            if prior_mean.shape != (num_shapes,):
+                raise ProblemError('prior_mean', f'expected {num_shapes} coefficients, got {prior_mean.shape[0]}')
+        return cls(keypoints, basis, weights, alpha, sx, sy, prior_weight, prior_mean)
 
     def shape(self, coefficients) -> np.ndarray:
         """S = sum_k c_k B_k, (N, 3)."""
@@ -144,10 +172,10 @@ class ShapeProblem:
         return self.keypoints - projected - np.asarray(translation)
 
     def objective(self, rotation, translation, coefficients) -> float:
-        """The value of eq. (11)."""
+        """The value of eq. (11), plus the shape prior."""
         residuals = self.residuals(rotation, translation, coefficients)
         return float(np.sum(self.weights * np.sum(residuals ** 2, axis=1))
-                     + self.alpha * np.sum(np.abs(coefficients)))
+                     + self.alpha * np.sum(np.abs(coefficients)) + self.prior(coefficients))
 
     def optimal_translation(self, rotation, coefficients) -> np.ndarray:
         """eq. (15): t* = z_bar^w - Pi R (sum_k c_k B_bar_k^w)."""
@@ -168,7 +196,8 @@ class NormalizedProblem:
 
     The objective is exact under this change of variables:
         f_caller(c, R) = objective_scale * f_n(c / coefficient_scale, R)
-    where f_n(c_n, R) = sum_i w_n,i ||z_n,i - Pi R sum_k c_n,k D_k,i||^2 + sum_k alpha_n,k c_n,k.
+    where f_n(c_n, R) = sum_i w_n,i ||z_n,i - Pi R sum_k c_n,k D_k,i||^2 + sum_k alpha_n,k c_n,k
+                        + sum_k lambda_n,k (c_n,k - m_n,k)^2   (the shape prior, if any).
     """
 
     problem: ShapeProblem
@@ -181,6 +210,8 @@ class NormalizedProblem:
     objective_scale: float
     bound_factor: float            # the box is c_n <= 1, i.e. c_k <= bound_factor * (Sec. 5.1 scale)
     projection: np.ndarray = field(repr=False)   # Pi / max(s_x, s_y)
+    prior_weight: np.ndarray | None = None       # lambda_n (K,); None: no prior
+    prior_mean: np.ndarray | None = None         # m_n (K,)
 
     @classmethod
     def from_problem(cls, problem: ShapeProblem, bound_factor: float = 1.0) -> 'NormalizedProblem':
@@ -209,6 +240,10 @@ class NormalizedProblem:
             objective_scale=objective_scale,
             bound_factor=float(bound_factor),
             projection=problem.projection / projection_scale,
+            # lambda ||c - c_bar||^2 with c = coefficient_scale * c_n, divided by objective_scale
+            prior_weight=(problem.prior_weight * coefficient_scale ** 2 / objective_scale
+                          if problem.prior_weight > 0 else None),
+            prior_mean=problem.prior_centre / coefficient_scale if problem.prior_weight > 0 else None,
         )
 
     @property
@@ -216,10 +251,17 @@ class NormalizedProblem:
         return self.basis.shape[0]
 
     def objective(self, rotation, coefficients_n) -> float:
-        """f_n of eq. (12) in normalized units."""
+        """f_n of eq. (12) in normalized units (with the shape prior, if any)."""
         shape = np.tensordot(coefficients_n, self.basis, axes=1)
         residuals = self.keypoints - shape @ (self.projection @ rotation).T
-        return float(np.sum(self.weights * np.sum(residuals ** 2, axis=1)) + self.alpha @ coefficients_n)
+        return float(np.sum(self.weights * np.sum(residuals ** 2, axis=1)) + self.alpha @ coefficients_n
+                     + self.prior(coefficients_n))
+
+    def prior(self, coefficients_n) -> float:
+        """sum_k lambda_n,k (c_n,k - m_n,k)^2 (0 without a prior)."""
+        if self.prior_weight is None:
+            return 0.0
+        return float(self.prior_weight @ (np.asarray(coefficients_n, float) - self.prior_mean) ** 2)
 
     def to_caller_coefficients(self, coefficients_n) -> np.ndarray:
         return np.asarray(coefficients_n) * self.coefficient_scale

@@ -243,14 +243,25 @@ class MomentRelaxation:
         np.add.at(q, lifted, -2.0 * g)
         q += np.bincount(pairs.ravel(), weights=H.ravel(), minlength=self.num_moments)
         q[coeff_ids] += problem.alpha
+        if problem.prior_weight is not None:
+            # lambda (c_k - m_k)^2 = lambda c_k^2 - 2 lambda m_k c_k + lambda m_k^2: moments of
+            # degree <= 2 in c, all in the moment matrix of either basis.
+            lam, mean = problem.prior_weight, problem.prior_mean
+            q[0] += float(lam @ mean ** 2)
+            q[coeff_ids] -= 2.0 * lam * mean
+            q[self._square_ids()] += lam
         return q
+
+    def _square_ids(self) -> np.ndarray:
+        """Moment indices of c_k^2, k = 0..K-1."""
+        return np.array([self.index[(k, k)] for k in range(self.num_shapes)])
 
     def objective_gram_dual(self, problem: NormalizedProblem) -> np.ndarray:
         """The dual vector (SCS form) of the trivial SOS certificate f_n >= 0.
 
         Eq. (12) is a sum of squares of polynomials linear in [1, c (x) r]:
-        f_n = [1; y]^T [[q_0, -g^T], [-g, H]] [1; y] (+ alpha . c, put on the (1, c_k) entries), a
-        Gram matrix Q on the moment basis. Y_M = Q with every other multiplier zero satisfies
+        f_n = [1; y]^T [[q_0, -g^T], [-g, H]] [1; y] (+ alpha . c, put on the (1, c_k) entries, and
+        the shape prior's own square on [1, c]), a Gram matrix Q on the moment basis. Y_M = Q with every other multiplier zero satisfies
         A^T d + q = 0 exactly, with value -b . d = 0; Q is PSD when alpha = 0. A dual certificate
         search started from the projection of this point onto a candidate's face starts much
         closer to the certificate than the least-norm point (dual_certificate.py).
@@ -270,6 +281,13 @@ class MomentRelaxation:
         coefficient_rows = np.array([position[(k,)] for k in range(K)])
         gram[0, coefficient_rows] += problem.alpha / 2.0
         gram[coefficient_rows, 0] += problem.alpha / 2.0
+        if problem.prior_weight is not None:
+            # the prior's own sum of squares on [1, c]: [[lam . m^2, -(lam m)^T], [-lam m, diag(lam)]]
+            lam, mean = problem.prior_weight, problem.prior_mean
+            gram[0, 0] += float(lam @ mean ** 2)
+            gram[0, coefficient_rows] -= lam * mean
+            gram[coefficient_rows, 0] -= lam * mean
+            gram[coefficient_rows, coefficient_rows] += lam
         dual = np.zeros(self.A.shape[0])
         start, stop, lower_i, lower_j = self._svec_slices[0]
         dual[start:stop] = gram[lower_i, lower_j] * np.where(lower_i == lower_j, 1.0, np.sqrt(2.0))

@@ -234,9 +234,11 @@ def test_the_shape_prior_beats_the_mean_shape_and_no_prior():
 
 def test_certificate_agrees_with_an_independent_shape_star_solve():
     """Every certificate the solver reports is checked here against Shape* (SCS path) solving
-    the same corrected problem independently: the lower bound never exceeds that optimum, and
-    'certified' means the weak form is that problem's optimum within the gap and the published
-    rotation lies within 2 degrees of it."""
+    the same corrected problem (with the estimate's shape prior) independently, and against a
+    search of that problem that uses no relaxation (test/global_minimum.py): the lower bound
+    never exceeds either optimum, and 'certified' means the weak form is that problem's optimum
+    within the gap and the published rotation lies within 2 degrees of it."""
+    from global_minimum import brute_force_minimum
     basis = toy_basis()
     model = BasisModel(name='toy', units='m', keypoint_names=tuple(f'k{i}' for i in range(12)), shapes=basis)
     certified = 0
@@ -248,15 +250,23 @@ def test_certificate_agrees_with_an_independent_shape_star_solve():
         certificate, weak = found.weak.certificate, found.weak
         corrected, _ = weak_perspective_keypoints(found.rotation, found.position, metric_shape(basis, found.coefficients),
                                                   scene.keypoints, ImageModel(scene.config.intrinsics), weak.inliers)
-        problem = ShapeProblem.create(corrected, basis, weak.inliers.astype(float), 0.0, 1.0, 1.0)
-        assert weak.objective == pytest.approx(problem.objective(weak.rotation, weak.translation, weak.coefficients))
+        problem = ShapeProblem.create(corrected, basis, weak.inliers.astype(float), 0.0, 1.0, 1.0,
+                                      prior_weight=found.prior_weight / found.scale ** 2,
+                                      prior_mean=np.full(len(basis), found.scale / len(basis)))
+        assert (problem.prior_weight > 0) == (prior > 0)
+        assert weak.objective == pytest.approx(problem.objective(weak.rotation, weak.translation, weak.coefficients),
+                                               rel=1e-9, abs=1e-9)
         independent = ShapeStar(basis, certify_candidates=False).solve_problem(problem)
         assert independent.certificate.certified
+        searched, _ = brute_force_minimum(problem, np.random.default_rng(seed), starts=400,
+                                          extra_rotations=[found.rotation])
         assert certificate.lower_bound <= independent.objective * (1 + 1e-6) + 1e-9     # a valid bound
+        assert certificate.lower_bound <= searched * (1 + 1e-6) + 1e-9
         assert weak.objective >= independent.objective * (1 - 1e-3) - 1e-9              # nothing beats the optimum
         if certificate.certified:
             certified += 1
             assert weak.objective <= independent.objective * (1 + 2e-3) + 1e-9          # it is that optimum
+            assert weak.objective <= searched * (1 + 2e-3) + 1e-9
             assert rotation_angle_deg(weak.rotation, found.rotation) <= 2.0
             assert rotation_angle_deg(independent.rotation, found.rotation) <= 2.1
         if noise == 0.0:
