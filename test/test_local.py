@@ -52,6 +52,29 @@ def test_coefficient_step_with_lasso_and_box():
     np.testing.assert_allclose(found, reference.x, atol=1e-5)
 
 
+def test_coefficient_step_and_refine_with_a_shape_prior():
+    """With the ridge lambda ||c - c_bar||^2: the coefficient step against NNLS on the problem
+    with the prior's rows appended (written out here), and refine ends at a point where no
+    small step in the rotation or the coefficients lowers f_n."""
+    rng = np.random.default_rng(2)
+    synthetic = sec71_problem(5, rng, num_keypoints=12, noise_sigma=0.5)
+    problem = ShapeProblem.create(synthetic.keypoints, synthetic.basis, prior_weight=50.0,
+                                  prior_mean=np.full(5, 0.4))
+    normalized = NormalizedProblem.from_problem(problem)
+    rotation = random_rotation(rng)
+    columns = np.einsum('knd,ed->kne', normalized.basis, normalized.projection @ rotation)
+    design = np.vstack([columns.reshape(5, -1).T, np.diag(np.sqrt(normalized.prior_weight))])
+    target = np.concatenate([normalized.keypoints.ravel(), np.sqrt(normalized.prior_weight) * normalized.prior_mean])
+    expected, _ = nnls(design, target)
+    np.testing.assert_allclose(solve_coefficients(normalized, rotation), expected, atol=1e-8)
+    local = refine(normalized, expected, rotation, max_iterations=200)
+    value = normalized.objective(local.rotation, local.coefficients)
+    assert value == pytest.approx(local.objective, rel=1e-12)
+    for step in rng.normal(size=(20, 8)) * 1e-4:
+        moved = np.clip(local.coefficients + step[3:], 0.0, None)
+        assert normalized.objective(exp_so3(step[:3]) @ local.rotation, moved) >= value - 1e-12 * value
+
+
 def test_rotation_step_recovers_the_truth_without_noise():
     rng = np.random.default_rng(2)
     synthetic = sec71_problem(3, rng, noise_sigma=0.0)

@@ -182,6 +182,34 @@ def test_normalization_round_trip_in_caller_units():
             np.testing.assert_allclose(normalized.to_caller_coefficients(coefficients_n), coefficients, rtol=1e-14)
 
 
+def test_shape_prior_is_in_the_objective_and_survives_normalization():
+    """lambda ||c - c_bar||^2 added to eq. (11), written out here; Theorem 4's identity holds
+    with it (the prior does not depend on t, so eq. (15) still eliminates t)."""
+    rng = np.random.default_rng(7)
+    base = _random_problem(4)
+    mean = rng.uniform(0.1, 1.0, K)
+    problem = ShapeProblem.create(base.keypoints, base.basis, base.weights, base.alpha, base.sx, base.sy,
+                                  prior_weight=3.5, prior_mean=mean)
+    normalized = NormalizedProblem.from_problem(problem, 1.5)
+    for _ in range(5):
+        rotation, translation, coefficients = random_rotation(rng), rng.normal(size=2), rng.uniform(0, 2, K)
+        assert problem.objective(rotation, translation, coefficients) == pytest.approx(
+            base.objective(rotation, translation, coefficients) + 3.5 * np.sum((coefficients - mean) ** 2), rel=1e-12)
+        caller = problem.objective(rotation, problem.optimal_translation(rotation, coefficients), coefficients)
+        assert normalized.objective_scale * normalized.objective(
+            rotation, normalized.to_normalized_coefficients(coefficients)) == pytest.approx(caller, rel=1e-12)
+
+
+@pytest.mark.parametrize('weight, mean, field', [(-1.0, None, 'prior_weight'), (np.nan, None, 'prior_weight'),
+                                                 ('x', None, 'prior_weight'), (1.0, [0.0, 1.0], 'prior_mean'),
+                                                 (1.0, [np.inf] * K, 'prior_mean')])
+def test_bad_shape_prior_names_the_field(weight, mean, field):
+    base = _random_problem(5)
+    with pytest.raises(ProblemError) as error:
+        ShapeProblem.create(base.keypoints, base.basis, base.weights, prior_weight=weight, prior_mean=mean)
+    assert error.value.field == field
+
+
 def test_normalized_data_is_in_the_unit_circle_and_sphere():
     """Sec. 5.1: visible keypoints centred on their weighted centroid, max radius 1; each basis
     shape centred with max radius ``bound_factor``; weights at most 1."""

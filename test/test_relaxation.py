@@ -13,13 +13,14 @@ from shape_estimator.relaxation import MomentRelaxation, so3_constraints
 from shape_estimator.rotations import random_rotation
 
 
-def _problem(num_shapes, seed, num_points=15, alpha=0.2, sx=1.2, sy=0.9):
+def _problem(num_shapes, seed, num_points=15, alpha=0.2, sx=1.2, sy=0.9, prior_weight=0.0):
     rng = np.random.default_rng(seed)
     basis = rng.normal(size=(num_shapes, num_points, 3))
     keypoints = rng.normal(size=(num_points, 2)) * 30.0 + 100.0
     weights = rng.uniform(0.2, 3.0, size=num_points)
     weights[0] = 0.0
-    problem = ShapeProblem.create(keypoints, basis, weights, alpha=alpha, sx=sx, sy=sy)
+    problem = ShapeProblem.create(keypoints, basis, weights, alpha=alpha, sx=sx, sy=sy, prior_weight=prior_weight,
+                                  prior_mean=rng.uniform(0.5, 2.0, num_shapes))
     return NormalizedProblem.from_problem(problem)
 
 
@@ -100,10 +101,12 @@ def test_so3_constraints_vanish_exactly_on_rotations():
 
 @pytest.mark.parametrize('variant', sorted(VARIANTS))
 @pytest.mark.parametrize('num_shapes', [1, 3, 5])
-def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, variant):
+@pytest.mark.parametrize('prior_weight', [0.0, 40.0])
+def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, variant, prior_weight):
     relaxation = _relaxation(num_shapes, variant)
     rng = np.random.default_rng(num_shapes)
-    normalized = _problem(num_shapes, seed=num_shapes)
+    normalized = _problem(num_shapes, seed=num_shapes, prior_weight=prior_weight)
+    assert (normalized.prior_weight is not None) == (prior_weight > 0)
     q = relaxation.objective_vector(normalized)
     for _ in range(5):
         coefficients, rotation = rng.uniform(0, 2.0, num_shapes), random_rotation(rng)
@@ -115,12 +118,13 @@ def test_objective_vector_reproduces_f_on_rank_one_moments(num_shapes, variant):
 @pytest.mark.parametrize('variant', sorted(VARIANTS))
 @pytest.mark.parametrize('num_shapes', [1, 3, 5])
 def test_objective_gram_dual_is_the_trivial_certificate(num_shapes, variant):
-    """Y_M = the Gram matrix of eq. (12)'s residuals: dual feasible up to round-off, value 0,
-    PSD without the lasso term, and m(x)^T Y_M m(x) = f_n(x) at random points."""
+    """Y_M = the Gram matrix of eq. (12)'s residuals (and of the shape prior's): dual feasible
+    up to round-off, value 0, PSD without the lasso term, and m(x)^T Y_M m(x) = f_n(x) at
+    random points."""
     relaxation = _relaxation(num_shapes, variant)
     rng = np.random.default_rng(10 + num_shapes)
-    for alpha in (0.0, 0.2):
-        normalized = _problem(num_shapes, seed=num_shapes, alpha=alpha)
+    for alpha, prior_weight in ((0.0, 0.0), (0.2, 0.0), (0.0, 40.0)):
+        normalized = _problem(num_shapes, seed=num_shapes, alpha=alpha, prior_weight=prior_weight)
         q = relaxation.objective_vector(normalized)
         dual = relaxation.objective_gram_dual(normalized)
         assert np.abs(relaxation.A.T @ dual + q).max() <= 1e-12 * np.abs(q).max()
