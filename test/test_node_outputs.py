@@ -213,7 +213,9 @@ def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_f
     certificate is of (the frame's inlier keypoints corrected to weak perspective at the pose
     and shape the entry gives) has an optimum no lower bound may exceed and, when certified, the
     entry's objective is that optimum; its rotation is within 2 deg of the published estimate of
-    that frame. Later estimates of the track carry the newest certified frame's stamp."""
+    that frame. Later estimates of the track carry the newest certified frame's stamp. (No shape
+    prior here, shape_prior 0, so that the entry's pose, shape and inliers define the certified
+    problem; the prior's certificates are checked in test_perspective.py.)"""
     from shape_estimator_msgs.msg import ShapeEstimateArray
     from msg_adapters.keypoints import stamp_to_ns
     from scipy.spatial.transform import Rotation
@@ -223,7 +225,7 @@ def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_f
     config = SceneConfig(camera='perspective', depth=20.0, fx=800.0, fy=800.0, cx=300.0, cy=250.0, noise_px=0.5)
     estimator = Estimator(peer, 'outputs_background', PolygonStamped, toy_parameters(
         toy_file, input_type='polygon_stamped', fx=800.0, fy=800.0, cx=300.0, cy=250.0,
-        background_certify_evaluations=50, diagnostics_period_s=0.5), health=True)
+        background_certify_evaluations=50, diagnostics_period_s=0.5, shape_prior=0.0), health=True)
     try:
         certified = peer.subscribe(ShapeEstimateArray, '/outputs_background/certified')
         estimates = peer.subscribe(ShapeEstimateArray, '/outputs_background/estimates')
