@@ -15,9 +15,9 @@ by pipelines with certify_evaluations = budget (150, 300), no SDP fallback, no t
 ShapeStar's dual_start_rule (shape_estimator.shape_star.DUAL_START_RULES):
 - shipped: the trivial certificate (relaxation.objective_gram_dual) every time;
 - warm: the previous certificate's final dual of the car plus the change of the data term;
-- select (the product's rule): warm only when its starting penalty is below WARM_START_RATIO x the
-  shipped start's (the two penalties cost one spectrum each, counted); select@r: with ratio r
-  (the probe's 0.2);
+- certified (the product's rule): warm when the carried dual certified its own problem, else shipped;
+- select: warm only when its starting penalty is below WARM_START_RATIO x the shipped start's
+  (the two penalties cost one spectrum each, counted); select@r: with ratio r (the probe's 0.2);
 - split (``--rules split``): the start select takes with half the budget, then the other.
 The chain of dual states is each configuration's own (a warm start carries that rule's previous
 final dual). Reported per configuration: certified share, median spectra, seconds per
@@ -32,7 +32,7 @@ longest time without a certified frame (from the car's first estimate; targets: 
 and >= 50 % of frames at 10 Hz).
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/bench_stream_certificates.py [--quick]
-        [--frames 8] [--budgets 150,300] [--rules shipped,warm,select,select@0.2] [--schedule-s 3]
+        [--frames 8] [--budgets 150,300] [--rules shipped,certified,warm,select,select@0.2] [--schedule-s 3]
         [--trajectories pass,turn,stop_and_go] [--json PATH]
 
 Writes bench/results/stream_certificates.json (--quick: stream_certificates_quick.json).
@@ -72,7 +72,7 @@ DEFAULT_SEED = 16
 DEFAULT_FRAMES, QUICK_FRAMES = 8, 3
 DEFAULT_SCHEDULE_S, QUICK_SCHEDULE_S = 3.0, 1.5
 DEFAULT_BUDGETS = (150, 300)
-DEFAULT_RULES = 'shipped,warm,select,select@0.2'
+DEFAULT_RULES = 'shipped,certified,warm,select,select@0.2'
 FEW_INLIERS = 12   # the per-frame table splits the estimates at this many inliers
 TARGETS = {'longest_gap_s_max': 1.0, 'certified_share_at_10hz_min': 0.5}
 
@@ -226,7 +226,7 @@ def main(argv=None) -> int:
     parser.add_argument('--schedule-s', type=float, default=None,
                         help=f'seconds of each stream in the scheduled pass (default {DEFAULT_SCHEDULE_S:g}; 0: skip)')
     parser.add_argument('--schedule-budget', type=int, default=150)
-    parser.add_argument('--schedule-rules', default='shipped,select')
+    parser.add_argument('--schedule-rules', default='shipped,certified,warm,select')
     parser.add_argument('--trajectories', default=','.join(TRAJECTORIES), help='comma-separated subset')
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED)
     parser.add_argument('--quick', action='store_true',

@@ -42,16 +42,18 @@ SEARCH_GAP_FRACTION = 0.5
 # it starts from the trivial certificate at once.
 COLLINEAR_BASIS = 1e-2
 # Dual warm starts (DualState, solve_problem's dual_start): how the search's start is chosen.
-# 'select': from the carried dual when its starting penalty is below WARM_START_RATIO times the
-# trivial certificate's (both starts' penalties cost one spectrum each, counted in the budget),
-# else from the trivial certificate; 'warm': from the carried dual whenever there is one;
-# 'shipped': always from the trivial certificate; 'split': the start 'select' would take with
-# half the budget, then, when that did not certify, the other with the rest. Measured on
-# perspective car streams (bench/bench_stream_certificates.py, docs/certificate.md): at 300
-# spectra 'select' with ratio 1 certified 28 of 64 frames of turning cars, 'warm' 25, the
-# trivial certificate 24, 'select' with ratio 0.2 (which almost never took the warm start
-# there) 24; 'split' certified fewer than either start alone (half the budget is too little).
-DUAL_START_RULES = ('select', 'warm', 'shipped', 'split')
+# 'certified' (the default): from the carried dual when it certified its own problem, else from
+# the trivial certificate (a carried dual that failed tends to keep failing); 'warm': from the
+# carried dual whenever there is one; 'shipped': always from the trivial certificate; 'select':
+# from the carried dual when its starting penalty is below WARM_START_RATIO times the trivial
+# certificate's (both penalties cost one spectrum each, counted in the budget), else from the
+# trivial certificate; 'split': the start 'select' would take with half the budget, then, when
+# that did not certify, the other with the rest. Measured on perspective car streams
+# (bench/bench_stream_certificates.py, docs/certificate.md#certifying-streams): 94 % of the
+# frames certified by every start; median 15 spectra from the carried dual ('warm',
+# 'certified'), 19 from the trivial certificate, 19 with 'select' (its two penalties included;
+# the lower penalty does not predict the shorter search), 21 with the probe's ratio 0.2.
+DUAL_START_RULES = ('certified', 'warm', 'shipped', 'select', 'split')
 WARM_START_RATIO = 1.0
 
 
@@ -190,7 +192,7 @@ class ShapeStar:
                  max_iters: int = 20000, time_limit_s: float = 0.0, coefficient_bound: float = 1.0,
                  max_bound_expansions: int = 3, polish: bool = True, relaxation: str = 'stiefel',
                  certify_candidates: bool = True, sdp_fallback: bool = True, certify_evaluations: int = 150,
-                 dual_start_rule: str = 'select', warm_start_ratio: float = WARM_START_RATIO):
+                 dual_start_rule: str = 'certified', warm_start_ratio: float = WARM_START_RATIO):
         self.basis = validate_basis(basis)
         self.alpha, self.sx, self.sy = validate_parameters(alpha, sx, sy)
         if not 0 < gap_tolerance < 1:
@@ -377,6 +379,8 @@ class ShapeStar:
             warm = carried_dual(relaxation, dual_start, normalized, gram)
             if self.dual_start_rule == 'warm':
                 starts = [('warm', warm)]
+            elif self.dual_start_rule == 'certified':
+                starts = [('warm', warm)] if dual_start.certified else starts
             else:
                 shipped_penalty = certifier.start_penalty(face, gram)
                 warm_penalty = certifier.start_penalty(face, warm)

@@ -10,6 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from global_minimum import brute_force_minimum
 
 from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import Detection, Frame
@@ -100,7 +101,7 @@ def test_warm_started_bounds_are_below_an_independent_scs_optimum():
     relaxation = moment_relaxation(len(basis))
     independent = [ShapeStar(basis, certify_candidates=False).solve_problem(p) for p, _, _ in problems]
     assert all(e.certificate.certified for e in independent)
-    for rule in ('warm', 'select', 'split'):
+    for rule in ('certified', 'warm', 'select', 'split'):
         star = ShapeStar(basis, certify_evaluations=150, sdp_fallback=False, dual_start_rule=rule)
         state, certified = None, 0
         for (problem, rotation, coefficients), optimum in zip(problems, independent):
@@ -146,21 +147,28 @@ def car_estimates():
 
 def test_car_certificates_are_valid_bounds_whatever_the_start(car_estimates):
     """Car frames certified in sequence with the carried dual: each bound equals the valid bound
-    of the returned dual recomputed, lies below the objective at the published estimate and at
-    the true pose and shape (feasible points of the same problem), and the rule never starts the
+    of the returned dual recomputed, lies below the objective at the published estimate, at the
+    true pose and shape (feasible points of the same problem) and below the minimum a search
+    without relaxation finds (test/global_minimum.py), and the 'select' rule never starts the
     search from a higher penalty than the shipped start's."""
     config, estimates = car_estimates
     solver = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=config.intrinsics, certify_evaluations=60,
                               sdp_fallback=False)
-    star, relaxation = solver.certifier, solver.certifier.relaxation
+    relaxation = solver.certifier.relaxation
+    star = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=config.intrinsics, certify_evaluations=60,
+                            sdp_fallback=False, dual_start_rule='select').certifier    # the penalty rule
     state = None
     for item, estimate in estimates:
         found, new_state = solver.certify_estimate(item.keypoints, item.weights, estimate, state)
         weak, bound = found.weak, found.weak.certificate
         problem = ShapeProblem.create(item.keypoints, CAR.shapes, item.weights, 0.0, 1.0, 1.0)
         weak_problem, published, _, _ = solver._weak_form(problem, estimate.rotation, estimate.position,
-                                                          estimate.coefficients, weak.inliers, '')
+                                                          estimate.coefficients, weak.inliers, '',
+                                                          estimate.prior_weight)
         assert bound.lower_bound <= published.objective * (1 + 1e-9)
+        searched, _ = brute_force_minimum(weak_problem, np.random.default_rng(0), starts=200, polished=3,
+                                          extra_rotations=[estimate.rotation])
+        assert bound.lower_bound <= searched * (1 + 1e-6)      # below a search that uses no relaxation
         truth = item.truth
         shape_scale = published.coefficients.sum()
         true_c = truth.metric_coefficients * shape_scale
@@ -258,11 +266,12 @@ def test_dual_states_are_bounded_and_keep_the_recent_keys(car_estimates):
     assert len(solver.dual_states) == 2 and 'x' not in solver.dual_states
 
 
-def test_warm_starts_certify_more_of_a_turning_car_than_the_shipped_start():
+def test_warm_starts_certify_a_turning_car_in_fewer_spectra_than_the_shipped_start():
     """The first 12 frames of a car turning at 10 Hz (1 px, no outliers; the stream of
-    bench_stream_certificates' turn / 10 Hz / 0 %), certified in sequence within 300 spectra:
-    measured, the trivial certificate certifies frames 6-11 (6), the rule (ShapeStar's default
-    'select') also frame 4, two frames after the search first comes within the gap (7). The bounds
+    bench_stream_certificates' turn / 10 Hz / 0 %), certified in sequence within 150 spectra:
+    every frame is certified from either start; measured, the trivial certificate took 220
+    spectra in all (15-24 per frame), the default rule (the carried dual of a certified frame)
+    142 (4-17), the penalty rule 'select' 220 (its two penalties per frame included). The bounds
     themselves are checked in the tests above."""
     seed = int(np.random.SeedSequence([16, 1, 10, 0]).generate_state(1)[0] & 0x7FFFFFFF)
     config = StreamConfig(trajectory='turn', rate_hz=10.0, outlier_rate=0.0, duration_s=1.3, cars=1,
@@ -274,16 +283,17 @@ def test_warm_starts_certify_more_of_a_turning_car_than_the_shipped_start():
     frames = [(d, solver.solve(d.keypoints, d.weights)) for f in stream.frames for d in f.detections
               if d.track_id == car][:12]
     assert len(frames) == 12
-    certified = {}
-    for rule in ('shipped', 'select'):
+    spectra, certified = {}, {}
+    for rule in ('shipped', 'certified'):
         certifier = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=config.intrinsics,
-                                     certify_evaluations=300, sdp_fallback=False, dual_start_rule=rule)
-        state, marks = None, []
+                                     certify_evaluations=150, sdp_fallback=False, dual_start_rule=rule)
+        state, used, marks = None, [], []
         for item, estimate in frames:
             found, new_state = certifier.certify_estimate(item.keypoints, item.weights, estimate, state)
-            state = new_state or state
+            used.append(new_state.evaluations)
             marks.append(bool(found.weak.certificate.certified))
-        certified[rule] = marks
-    shipped, select = sum(certified['shipped']), sum(certified['select'])
-    assert shipped >= 5 and select >= shipped + 1, certified
-    assert certified['select'].index(True) < certified['shipped'].index(True), certified
+            state = new_state
+        spectra[rule], certified[rule] = used, marks
+    assert all(certified['shipped']) and all(certified['certified']), certified
+    assert sum(spectra['certified']) <= 0.8 * sum(spectra['shipped']), spectra
+    assert CameraShapeSharp(CAR.shapes, noise_bound=10.0).certifier.dual_start_rule == 'certified'   # the default
