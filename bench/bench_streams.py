@@ -265,7 +265,8 @@ def certification_per_car(records) -> list:
         result.append({'car': car, 'detections': len(own), 'certified': len(certified),
                        'share': len(certified) / len(own), 'life_s': times[-1] - times[0],
                        'max_gap_s': float(np.max(np.diff(marks))) if len(marks) > 1 else 0.0,
-                       'first_certificate_s': (certified[0] - times[0]) if certified else float('inf')})
+                       'first_certificate_s': (certified[0] - times[0]) if certified else float('inf'),
+                       'certified_at_s': [round(t - times[0], 3) for t in certified]})
     return result
 
 
@@ -385,7 +386,8 @@ def run_setting_node(setting, rates, streams: int, duration_s: float, seed: int,
     for rate in rates:
         runs = []
         with NodeSession(peer, env, overrides, categories) as session:
-            session.play(draw_stream(model, setting, 0.2, 10_000, seed, 1.0), category)   # warm-up, not measured
+            warm = draw_stream(model, setting, 0.2, 10_000, seed, 3.0)                   # warm-up, not measured
+            session.play(replace(warm, frames=[f for f in warm.frames if f.detections][:10]), category)
             before = peer.latest_health()
             for index in range(streams):
                 stream = draw_stream(model, setting, rate, index, seed, duration_s)
@@ -405,7 +407,9 @@ def run_setting_node(setting, rates, streams: int, duration_s: float, seed: int,
                              'duration_s': len(stream.frames) / stream.config.rate_hz,
                              'trajectory': stream.config.trajectory, 'seed': stream.seed, 'cars': len(stream.cars),
                              'sent_late': played['sent_late'],
-                             'certificates_received': len(played['certified'])})
+                             'certificates_received': len(played['certified']),
+                             'certificate_ms': [float(entry.solve_time) * 1e3
+                                                for _, entry in played['certified'].values()]})
             after = peer.latest_health()
         summary = summarize(runs)
         frames = [f for r in runs for f in r['frames']]
@@ -420,6 +424,9 @@ def run_setting_node(setting, rates, streams: int, duration_s: float, seed: int,
                            'p99': percentile([f['latency_ms'] for f in frames], 99),
                            'max': percentile([f['latency_ms'] for f in frames], 100)},
             'certificates_received': sum(r['certificates_received'] for r in runs),
+            'certificate_solve_ms': {'p50': percentile([t for r in runs for t in r['certificate_ms']], 50),
+                                     'p90': percentile([t for r in runs for t in r['certificate_ms']], 90),
+                                     'max': percentile([t for r in runs for t in r['certificate_ms']], 100)},
             'health_delta': counted, 'health_final': after,
             'exit_code': session.exit_code, 'tracebacks': session.tracebacks, 'log_tail': session.log_tail}
         summary['streams'] = [{'trajectory': r['trajectory'], 'seed': r['seed'], 'cars': r['cars'],

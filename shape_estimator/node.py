@@ -330,6 +330,7 @@ class EstimatorCore:
             self._certified = output(typed_messages.message_type(), '~/certified')
             self._certifier = ProcessPool(1, threads=values['blas_threads'], nice=BACKGROUND_NICENESS)
             self._certifier.warm_up()
+            self._certifying(self._active)
         # The health report is no output: it is published whenever the pipeline exists (the
         # lifecycle node's report says whether it is active).
         self._diagnostics = self._own(self.node.destroy_publisher,
@@ -448,12 +449,15 @@ class EstimatorCore:
         with self._lock:
             if spec in self._pending:
                 self._pending.remove(spec)
-            if spec.generation > self._active.generation:
+            activated = spec.generation > self._active.generation
+            if activated:
                 self._active = spec
                 if self._pool is None:
                     self._pipeline = pipeline
                 self._apply_error = ''
             self._lock.notify_all()
+        if activated and self._certifier is not None:
+            self._certifying(spec)
 
     def on_set_parameters(self, parameters) -> SetParametersResult:
         """The on-set-parameters callback: validate the new values synchronously, then have the
@@ -773,19 +777,32 @@ class EstimatorCore:
                 return
             track_id = min(self._certify_jobs, key=lambda t: self._last_certified.get(t, (-1.0, False))[0])
             pending, detection, spec = self._certify_jobs.pop(track_id)
-            active, certifying = self._certify_spec
-            if active is not spec:
-                certifying = PipelineSpec(spec.models, dataclasses.replace(
-                    spec.config, certify_evaluations=int(self._values['background_certify_evaluations']),
-                    sdp_fallback=False))
-                self._certify_spec = (spec, certifying)
             self._certify_running = (track_id, pending)
+        certifying = self._certifying(spec)
         frame = dataclasses.replace(pending.frame, detections=[detection])
         try:
             future = self._certifier.submit(certifying, frame, float(self._values['debug_certify_delay_s']))
         except RuntimeError:                  # stopped
             return
         future.add_done_callback(self._on_certificate)
+
+    def _certifying(self, spec: PipelineSpec) -> PipelineSpec:
+        """The background certifier's pipeline for ``spec`` (its search budget, no SDP fallback):
+        made once per active spec and built in the certifier process at once, so that the first
+        certificate of a stream does not wait for that build (about 1 s)."""
+        with self._certify_lock:
+            active, certifying = self._certify_spec
+            if active is spec:
+                return certifying
+            certifying = PipelineSpec(spec.models, dataclasses.replace(
+                spec.config, certify_evaluations=int(self._values['background_certify_evaluations']),
+                sdp_fallback=False))
+            self._certify_spec = (spec, certifying)
+        try:
+            self._certifier.prepare(certifying)
+        except RuntimeError:                  # stopped
+            pass
+        return certifying
 
     def _on_certificate(self, future) -> None:
         with self._certify_lock:
