@@ -65,7 +65,10 @@ objective over the last ``fusion_window`` fused frames,
 D_f the sum of frame f's inliers' squared residuals (the pinhole, or weak perspective), with
 the forgetting weights w_f = 2^(-age_f / fusion_half_life_s) (a bad frame does not stick
 forever). Frames whose estimate is suspect (CameraEstimate.suspect non-empty) or
-inconsistent with the track are not fused. It is minimized by Gauss-Newton with the poses
+inconsistent with the track are not fused. The fusion is re-run at most every
+``fusion_period_s`` of stream time (the frames in between enter it at the next run; their
+updates carry the last fused shape): a shape that never changes needs no re-estimate 30 times
+a second, and each costs milliseconds on the node's publishing path. It is minimized by Gauss-Newton with the poses
 eliminated: each frame enters with the Schur-complement model of its data term in c at its
 pose, D_f(c_f + d) ~ D_f(c_f) + 2 g_f^T d + d^T H_f d (CameraEstimate.shape_gradient,
 shape_information at the frame's own estimate at first), the sum of the models plus the
@@ -154,6 +157,8 @@ class TrackerConfig:
     fusion_half_life_s: float = 10.0  # forgetting: a frame's weight halves with this age (inf: none)
     shape_prior: float | None = 1.0   # the solver's shape_prior (None: the prior weight is the frames' median)
     fused_estimate: str = 'mean'      # the fused shape: 'mean' of the track's posterior, or its 'mode'
+    fusion_period_s: float = 0.2      # the fused shape is re-estimated at most this often (stream time);
+                                      # the frames between enter it at the next (0: every frame)
 
     def validate(self) -> 'TrackerConfig':
         for name in ('confirm_hits', 'confirm_window', 'max_misses', 'min_keypoints', 'velocity_poses',
@@ -174,6 +179,8 @@ class TrackerConfig:
             raise ProblemError('shape_prior', f'must be >= 0 or None, got {self.shape_prior!r}')
         if not (np.isfinite(self.gate_fraction) and self.gate_fraction >= 0):
             raise ProblemError('gate_fraction', f'must be >= 0, got {self.gate_fraction!r}')
+        if not (np.isfinite(self.fusion_period_s) and self.fusion_period_s >= 0):
+            raise ProblemError('fusion_period_s', f'must be >= 0, got {self.fusion_period_s!r}')
         if self.fused_estimate not in ('mean', 'mode'):
             raise ProblemError('fused_estimate', f"must be 'mean' or 'mode', got {self.fused_estimate!r}")
         return self
@@ -733,6 +740,7 @@ class Track:
         self._fused_chains = None
         self.fusion = None                               # the last FusionResult (fused_coefficients computes it)
         self._fused_valid = False
+        self._fused_at_s = None                          # the newest fused frame's stamp at the last fusion
         self._motion_cache = None
         self._tracker = tracker
 
@@ -770,9 +778,15 @@ class Track:
 
     @property
     def fused_coefficients(self) -> np.ndarray | None:
-        """The shape fused over the track's frames (None before one was fused)."""
+        """The shape fused over the track's frames (None before one was fused). Re-estimated at
+        most every ``fusion_period_s`` of the frames' stamps (about 9 ms of CPU each for a full
+        window: the node does it for every track on its publishing path); in between, the last
+        fused shape."""
         if not self._fused_valid:
             config = self._tracker.config
+            if (self._fused is not None and self._fused_at_s is not None and self.terms
+                    and self.terms[-1].stamp_s - self._fused_at_s < config.fusion_period_s - 1e-6):
+                return self._fused.copy()
             result = joint_fusion(self.terms, self._tracker.basis, self._tracker.image, config.fusion_half_life_s,
                                   start=self._fused_mode, shape_prior=config.shape_prior,
                                   estimator=config.fused_estimate, budget=RELINEARIZE_BUDGET,
@@ -781,6 +795,7 @@ class Track:
                 self._fused, self._fused_mode, self._fused_chains = result.coefficients, result.mode, result.chains
                 self.terms = deque(result.terms, maxlen=self.terms.maxlen)
                 self.fusion = result
+                self._fused_at_s = self.terms[-1].stamp_s if self.terms else None
             self._fused_valid = True
         return None if self._fused is None else self._fused.copy()
 

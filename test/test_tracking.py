@@ -449,6 +449,35 @@ def test_the_fused_shape_is_never_far_worse_than_the_single_frames(trajectory, s
         assert fused <= 1.5 * min(single, single_all), (age, fused, single, single_all)
 
 
+def test_the_fused_shape_is_re_estimated_at_most_every_fusion_period():
+    """fusion_period_s 0.2 at 30 Hz: the published fused shape changes on one update in six
+    (not more often), stays the last fused one in between, and is as accurate against the truth
+    as fusing every frame (fusion_period_s 0) on the same estimates."""
+    stream = generate_stream(CAR, StreamConfig(trajectory='turn', cars=1, duration_s=3.0, rate_hz=30.0,
+                                               outlier_rate=0.2, noise_px=1.0), seed=5)
+    car = stream.cars[0]
+    frames = [f for f in stream.frames if any(d.track_id == car.track_id for d in f.detections)][:60]
+    periodic = Tracker('car', CAR, INTRINSICS, TrackerConfig(fusion_period_s=0.2))
+    every = Tracker('car', CAR, INTRINSICS, TrackerConfig(fusion_period_s=0.0))
+    _, out = tracked(stream, shipped_solver(), frames, periodic)
+    changes, previous, every_fused = [], None, []
+    for index, (frame, item, _, estimate, update) in enumerate(out):
+        fused = update.fused_coefficients
+        if fused is not None and (previous is None or not np.array_equal(fused, previous)):
+            changes.append(index)
+        previous = fused
+        (_, twin), = every.associate(stamp_ns(frame), [Detection.create('car', item.keypoints, item.weights, 0)])
+        every_fused.append(every.update(twin, stamp_ns(frame), estimate).fused_coefficients)
+    assert len(changes) >= 8 and np.all(np.diff(changes) >= 6), changes     # 0.2 s at 30 Hz: 6 frames
+    assert sum(not np.array_equal(a, b) for a, b in zip(every_fused[1:], every_fused[:-1])) >= 40
+    truth = car.metric_coefficients
+    late = [index for index in changes if index >= 30]
+    periodic_error = np.median([shape_error(out[i][4].fused_coefficients, truth, CAR.shapes) for i in late])
+    every_error = np.median([shape_error(every_fused[i], truth, CAR.shapes) for i in late])
+    # measured: changes at updates 0, 6, ..., 54; 0.032 m against 0.031 m fusing every frame
+    assert periodic_error <= 1.3 * every_error + 0.005, (periodic_error, every_error)
+
+
 def test_the_fused_shape_is_the_joint_estimate_of_the_frames():
     """The track's joint minimum against an independent joint solve: the sum over the frames of
     the data term with each frame's pose re-optimized (perspective.refine with the shape fixed)
