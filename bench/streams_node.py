@@ -93,11 +93,11 @@ class StreamPeer:
         with self.lock:
             return self.health[-1][1] if self.health else None
 
-    def wait_for_node(self, timeout_s: float) -> bool:
+    def wait_for_node(self, timeout_s: float, topics=('estimates', 'certified')) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if (self.publisher.get_subscription_count() >= 1
-                    and all(self.node.count_publishers(f'/{self.name}/{t}') >= 1 for t in ('estimates', 'certified'))
+                    and all(self.node.count_publishers(f'/{self.name}/{t}') >= 1 for t in topics)
                     and self.latest_health() is not None):
                 time.sleep(1.0)   # our subscriptions matched by the node's publishers too
                 return True
@@ -126,7 +126,8 @@ class NodeSession:
 
     def __enter__(self) -> 'NodeSession':
         self.node.start()
-        if not self.peer.wait_for_node(STARTUP_TIMEOUT_S) or not self.node.running():
+        topics = ('estimates', 'certified') if self.overrides.get('background_certify_evaluations') else ('estimates',)
+        if not self.peer.wait_for_node(STARTUP_TIMEOUT_S, topics) or not self.node.running():
             log = self.node.log()
             self.__exit__(None, None, None)
             raise RuntimeError(f'node did not come up within {STARTUP_TIMEOUT_S:g} s; its log:\n{log[-4000:]}')

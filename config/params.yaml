@@ -25,8 +25,8 @@
     gap_tolerance: 0.001        # relative gap, eq. (24), up to which an estimate counts as certified
     certify_time_limit_s: 1.0   # time budget per SDP solve / branch and bound; not certified in time -> WARN (0: none)
     sdp_fallback: false         # true: solve the SDP when the fast dual certificate search fails (slow)
-    certify_evaluations: 0      # spectra of the certificate search that exemplar models (car, human) need:
-                                # 150 certifies ~1/3 of car frames at ~2.6 frames/s; 0: uncertified, ~20 frames/s
+    certify_evaluations: 0      # spectra of the certificate search before publishing (a car frame needs ~20);
+                                # 0: publish at once, certify in the background (background_certify_evaluations)
     shape_prior: 1.0            # shape_sharp: weight of the prior toward the mean shape (0: none; see docs/camera.md)
 
     # Keypoint scores -> weights: binary (1), linear (score) or squared (score^2), for scores
@@ -40,7 +40,7 @@
     # Object tracks: track ids, a shape fused per track, the track's prediction as an extra start.
     tracking: true
     track_persistent_ids: false # true: PointCloud2 detection ids persist across frames
-    background_certify_evaluations: 0   # > 0: certify each track's newest frame in a background process
+    background_certify_evaluations: 150 # certify the newest frame of each track in a background process (0: off)
                                         # with this search budget, published on ~/certified. Read-only.
 
     # Online behaviour.

@@ -120,14 +120,14 @@ PARAMETERS = {
     'sdp_fallback': _plain('Solve the SDP (SCS, within certify_time_limit_s) when the dual certificate search '
                            'does not certify the estimate. false: publish it uncertified (WARN) at once, for '
                            'bounded latency.', False),
-    'certify_evaluations': _integer('Spectra (about 4 ms each for the car) of the dual certificate search '
-                                    'started from the trivial certificate, which nearly collinear exemplar '
-                                    'models (car, human) need to certify: 150 certifies about a third of '
-                                    'car frames at about 2.6 frames/s (2 solver processes); 0 (default) '
-                                    'publishes them uncertified at once (about 20 frames/s).', 0, 100000, 0),
+    'certify_evaluations': _integer('Spectra (about 2 ms each for the car) of the dual certificate search '
+                                    'before an estimate is published, which nearly collinear exemplar models '
+                                    '(car, human) need to certify (about 20 for a car frame with the shape '
+                                    'prior); 0 (default) publishes at once and leaves the certificates to '
+                                    'background_certify_evaluations.', 0, 100000, 0),
     'shape_prior': _floating('shape_sharp: weight of the prior toward the category mean shape (1: coefficients '
-                             'spread as if drawn uniformly on the simplex; 0: none, the estimate can then be '
-                             'certified on noisy data).', 0.0, 1e6, 1.0),
+                             'spread as if drawn uniformly on the simplex; 0: none). The certified problem '
+                             'keeps it.', 0.0, 1e6, 1.0),
     'tracking': _plain('Follow objects across frames: each estimate carries its track id and the shape '
                        'fused over the track, the track\'s prediction is an extra start for the solver, '
                        'and an estimate far from it is published as WARN.', True),
@@ -136,7 +136,7 @@ PARAMETERS = {
         'each track (the track certified longest ago first) is certified in one low-priority process with '
         'this certificate search budget (spectra), warm-started from the track\'s previous certificate, and '
         'published on ~/certified with that frame\'s stamp and track id; one job per track at most, nothing '
-        'waits for it. 0 = off.', 0, 100000, 0, True),
+        'waits for it. 0 = off.', 0, 100000, 150, True),
     'track_persistent_ids': _plain('The input\'s detection ids (PointCloud2 field detection) persist '
                                    'across frames: associate by them instead of by keypoint distance.', False),
     'score_threshold': _floating('Keypoints with score <= threshold get weight 0.', 0.0, 1.0, 0.0),
@@ -678,7 +678,7 @@ class EstimatorCore:
                 if self._pool.failed:
                     raise RuntimeError(f'the solver processes cannot be restarted: {self._pool.failed}')
                 for pending, spec, _, values in self._take(processes - len(in_flight)):
-                    future = self._pool.submit(spec, pending.frame, values['debug_solve_delay_s'])
+                    future = self._pool.submit_split(spec, pending.frame, values['debug_solve_delay_s'])
                     in_flight.append((future, pending, spec, values))
                     future.add_done_callback(wake)
             while in_flight and in_flight[0][0].done():

@@ -33,6 +33,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import ctypes
+import dataclasses
 import itertools
 import multiprocessing
 import multiprocessing.connection
@@ -530,6 +531,43 @@ class ProcessPool:
             self._jobs.append((future, spec, frame, delay_s))
             self._condition.notify_all()
         return future
+
+    def submit_split(self, pipeline, frame: Frame, delay_s: float = 0.0) -> concurrent.futures.Future:
+        """As :meth:`submit`, with the frame's detections dealt over the workers (detection j to
+        part j mod parts, as many parts as workers and detections) and solved side by side: a
+        frame of three cars waits for the slowest part, not for the sum of its solves. The
+        Future's FrameResult has the detections' results in the frame's order and the longest
+        part's process_ms; it fails as the first part that fails."""
+        parts = min(len(self._slots), len(frame.detections))
+        if parts <= 1:
+            return self.submit(pipeline, frame, delay_s)
+        dealt = [list(range(part, len(frame.detections), parts)) for part in range(parts)]
+        futures = [self.submit(pipeline, dataclasses.replace(frame, detections=[frame.detections[j] for j in indices]),
+                               delay_s) for indices in dealt]
+        combined = concurrent.futures.Future()
+        combined.set_running_or_notify_cancel()
+        remaining = [parts]
+        lock = threading.Lock()
+
+        def part_done(_):
+            with lock:
+                remaining[0] -= 1
+                if remaining[0]:
+                    return
+            try:
+                results = [future.result() for future in futures]
+            except BaseException as error:   # noqa: B902 - the frame fails as its part did
+                combined.set_exception(error)
+                return
+            merged = [None] * len(frame.detections)
+            for indices, result in zip(dealt, results):
+                for j, detection_result in zip(indices, result.results):
+                    merged[j] = detection_result
+            combined.set_result(dataclasses.replace(results[0], results=merged,
+                                                    process_ms=max(r.process_ms for r in results)))
+        for future in futures:
+            future.add_done_callback(part_done)
+        return combined
 
     def prepare(self, pipeline) -> concurrent.futures.Future:
         """Build ``pipeline`` in every worker, one worker at a time (the others keep solving

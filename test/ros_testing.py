@@ -186,9 +186,30 @@ def cmdline(pid: int) -> str:
         return ''
 
 
-def worker_pids(pid: int) -> list[int]:
-    """The node's solver processes (multiprocessing 'spawn' children, not the resource tracker)."""
+def _niceness(pid: int) -> int | None:
+    """The process's nice value (/proc/PID/stat field 19), None when it is gone."""
+    try:
+        stat = Path(f'/proc/{pid}/stat').read_text()
+    except OSError:
+        return None
+    return int(stat[stat.rindex(')') + 2:].split()[16])
+
+
+def _spawned(pid: int) -> list[int]:
     return [child for child in children(pid) if 'spawn_main' in cmdline(child) and _alive(child)]
+
+
+def worker_pids(pid: int) -> list[int]:
+    """The node's solver processes (multiprocessing 'spawn' children at the node's priority; not
+    the resource tracker, not the low-priority background certifier)."""
+    node_nice = _niceness(pid)
+    return [child for child in _spawned(pid) if _niceness(child) == node_nice]
+
+
+def certifier_pids(pid: int) -> list[int]:
+    """The node's background certificate process (a 'spawn' child below the node's priority)."""
+    node_nice = _niceness(pid)
+    return [child for child in _spawned(pid) if (_niceness(child) or 0) > (node_nice or 0)]
 
 
 def rss_bytes(pid: int) -> int:

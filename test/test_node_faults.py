@@ -13,8 +13,8 @@ from geometry_msgs.msg import PolygonStamped
 
 from msg_adapters.estimates import status_values
 from msg_adapters.keypoints import polygon_stamped_from_frame
-from ros_testing import (TIMEOUT_S, Estimator, NodeProcess, alive, cmdline, descendants, toy_model,
-                         wait_until, worker_pids)
+from ros_testing import (TIMEOUT_S, Estimator, NodeProcess, alive, certifier_pids, cmdline, descendants,
+                         toy_model, wait_until, worker_pids)
 from shape_estimator.detections import Detection, Frame
 from shape_estimator.synth import SceneConfig, generate_scene
 
@@ -150,6 +150,7 @@ def test_sigkill_of_the_node_leaves_no_process_behind(peer, toy_file):
         time.sleep(1.0)
         below = descendants(node.pid)
         assert len(worker_pids(node.pid)) == 2, [cmdline(p) for p in below]
+        assert len(certifier_pids(node.pid)) == 1, [cmdline(p) for p in below]   # shipped: on
         node.process.kill()
         node.process.wait(5.0)
         left = lambda: alive(below)                         # noqa: E731

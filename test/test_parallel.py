@@ -4,6 +4,7 @@ workers use one BLAS thread each whatever the environment says."""
 import os
 import signal
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -48,6 +49,26 @@ def test_worker_results_equal_the_in_process_results(pool):
         assert got.ok and want.ok and got.certified == want.certified
         np.testing.assert_allclose(got.estimate.rotation, want.estimate.rotation, atol=1e-9)
         np.testing.assert_allclose(got.estimate.coefficients, want.estimate.coefficients, rtol=1e-9, atol=1e-12)
+
+
+def test_a_split_frame_gives_the_whole_frame_results_in_its_order(pool):
+    """submit_split deals a frame's detections over the workers: the same results, in the
+    frame's order, as the frame solved in one piece (a rejected detection among them too)."""
+    pipeline = EstimationPipeline({'toy': TOY}, PipelineConfig(solver='shape_sharp', noise_bound=3.0))
+    detections = [replace(f.detections[0], index=10 + i) for i, f in enumerate(frames(5, seed=40))]
+    detections[3] = Detection.create('toy', np.full((12, 2), np.nan), np.ones(12), 13)
+    frame = Frame(7, 'cam', detections)
+    split = pool.submit_split(pipeline, frame).result(timeout=120)
+    whole = pipeline.process(frame)
+    assert split.stamp_ns == 7 and split.frame_id == 'cam'
+    assert [r.index for r in split.results] == [10, 11, 12, 13, 14]
+    for got, want in zip(split.results, whole.results):
+        assert got.ok == want.ok and got.error == want.error
+        if want.ok:
+            np.testing.assert_allclose(got.estimate.rotation, want.estimate.rotation, atol=1e-9)
+            np.testing.assert_allclose(got.coefficients, want.coefficients, rtol=1e-9, atol=1e-12)
+    single = pool.submit_split(pipeline, Frame(8, 'cam', detections[:1])).result(timeout=120)
+    np.testing.assert_allclose(single.results[0].estimate.rotation, whole.results[0].estimate.rotation, atol=1e-9)
 
 
 def test_a_new_pipeline_reaches_the_workers(pool):
