@@ -395,6 +395,38 @@ def streams_table(data: dict) -> list:
     return lines
 
 
+@_measured('streams_node')
+def streams_node_table(data: dict) -> list:
+    """Car streams played into the node at their real rate (streams_node.json)."""
+    rows = []
+    for setting, by_rate in data.get('results', {}).items():
+        for rate, row in by_rate.items():
+            node, cert, shape = row['node'], row['certification'], row.get('shape', {})
+            rows.append([setting, _percent(float(rate)), str(node['frames_sent']),
+                         _percent(node['answered_fraction']),
+                         f"{_number(node['latency_ms']['p50'], 0)} / {_number(node['latency_ms']['p99'], 0)}",
+                         _percent(cert['certified_share']),
+                         f"{_percent(cert['min_car_share'])} / {_percent(cert['median_car_share'])}",
+                         f"{_number(cert['median_max_gap_s'])} / {_number(cert['max_gap_s'])}",
+                         f"{row.get('catastrophic', '-')}",
+                         f"{row['identity'].get('non_overlapping', '-')} / {row['identity'].get('all', '-')}",
+                         f"{_number(shape.get('fused_1s_over_own_single_per_car'))} / "
+                         f"{_number(shape.get('fused_5s_over_own_single_per_car'))}"])
+    overrides = data.get('node', {}).get('overrides', {})
+    lines = [f"{_provenance(data)} {data.get('streams_per_rate', '?')} streams of {data.get('duration_s', '?')} s per "
+             f"setting and outlier rate (seed {data.get('seed', '?')}), published into the node (config/params.yaml, "
+             f"background_certify_evaluations {overrides.get('background_certify_evaluations', '?')}) at their real "
+             'rate. Latency: the estimate\'s arrival after its frame was sent, ms; certified: detections whose '
+             'estimate or background certificate is certified; per car: the share of its detections certified (the '
+             'lowest / the median car) and the longest time without a certificate in its life, s (median / largest); '
+             'failures: rotation error > 30°; identity switches of the cars that never overlap another / all; fused '
+             'shape error ÷ the same car\'s single-frame median up to then, 1 s / 5 s after it appears (median over '
+             'cars).', '']
+    lines += _table(['setting', 'outliers', 'frames', 'answered', 'latency p50 / p99', 'certified', 'per car',
+                     'uncertified for [s]', 'failures', 'identity switches', 'fused ÷ single 1 s / 5 s'], rows)
+    return lines
+
+
 # ---------------------------------------------------------------------------- against solvePnPRansac
 @_measured('vs_pnp')
 def vs_pnp_table(data: dict) -> list:
@@ -509,21 +541,36 @@ def status_table() -> str:
                      '`bench_vs_pnp.py`'])
     node = _results('node_rate.json')
     node_run = (node['runs'].get('20_hz') or next(iter(node['runs'].values()))) if node else None
-    if rate:
-        car = rate.get('shape_sharp', {}).get('car model', {})
-        search = next((row for name, row in car.items() if name.startswith('sdp_fallback=False (')), None)
-        if search:
-            rows.append(['Shape# on weak-perspective car views (1 px, 30 % outliers), certificate search on, '
-                         'no SDP fallback',
-                         f"certified {_percent(search['certified_rate'])}, {_seconds(search['cpu_s'])} s CPU each",
-                         'the node at its defaults (search off): certified '
-                         + (_percent(node_run['certified_fraction']) if node_run else '-'), '`bench_camera_rate.py`'])
     if node_run:
         rows.append([f"The node (config/params.yaml), one car per frame at {node_run['rate_hz']:g} Hz",
                      f"{node_run['output_fps']:.1f} frames/s answered, latency p50 "
                      f"{_seconds(node_run['latency_s']['p50'])} s, p99 {_seconds(node_run['latency_s']['p99'])} s",
                      f"targets: {node['targets']['fps']:g} frames/s, p99 {_seconds(node['targets']['p99_latency_s'])} s",
                      '`bench_node_rate.py`'])
+    streams = _results('streams_node.json')
+    if streams:
+        runs = [(setting, float(rate), row) for setting, by_rate in streams['results'].items()
+                for rate, row in by_rate.items()]
+        settings = ', '.join(streams['results'])
+        rates = sorted({rate for _, rate, _ in runs})
+        rows.append([f"Car streams into the node at their real rate ({settings}; "
+                     f"{100 * rates[0]:.0f}-{100 * rates[-1]:.0f} % outliers): answered, latency p99, failures",
+                     f"{_percent_span([row['node']['answered_fraction'] for _, _, row in runs])}, "
+                     + _span([row['node']['latency_ms']['p99'] for _, _, row in runs], lambda v: f'{v:.0f}', ' ms')
+                     + f", {sum(row['catastrophic'] for _, rate, row in runs if rate <= 0.3 + 1e-9)} rotation errors > "
+                       "30° up to 30 %",
+                     'targets: 100 %, 100 ms, 0', '`bench_streams.py --node`'])
+        rows.append(['the same streams: frames certified (background certificates), longest time a car went '
+                     'uncertified',
+                     _percent_span([row['certification']['certified_share'] for _, _, row in runs]) + ', '
+                     + _span([row['certification']['max_gap_s'] for _, _, row in runs], lambda v: f'{v:.1f}', ' s'),
+                     'targets: 50 % at 10 Hz, 1 s', '`bench_streams.py --node`'])
+        rows.append(['the same streams: fused shape error ÷ single-frame, 1 s / 5 s after a car appears',
+                     _span([row['shape']['fused_1s_over_own_single_per_car'] for _, _, row in runs],
+                           lambda v: f'{v:.2f}') + ' / '
+                     + _span([row['shape']['fused_5s_over_own_single_per_car'] for _, _, row in runs],
+                             lambda v: f'{v:.2f}'),
+                     'target: 0.5', '`bench_streams.py --node`'])
     bilinear = _results('bilinear.json')
     if bilinear:
         target = bilinear['results']['target']
@@ -546,6 +593,7 @@ RENDERERS = {
     'node_rate': node_rate_table,
     'certificate_search': certificate_search_table,
     'streams': streams_table,
+    'streams_node': streams_node_table,
     'vs_pnp': vs_pnp_table,
     'vs_pnp_targets': vs_pnp_targets,
 }
