@@ -1,7 +1,7 @@
 """The demo (``make demo``): synthesize, replay into the node, record, evaluate, report.
 
     python -m shape_estimator.cli.demo_pipeline [--output-dir out/demo] [--trajectory mixed] [--cars 3]
-                                                [--duration 20] [--rate 5] [--outlier-rate 0.2]
+                                                [--duration 20] [--rate 10] [--outlier-rate 0.2]
                                                 [--background-certify-evaluations 150]
     python -m shape_estimator.cli.demo_pipeline --sweep [--frames-per-rate 5] [--rate 0.5]
                                                 [--outlier-rates 0,0.1,...,0.7] [--depth 25]
@@ -61,7 +61,7 @@ OUTPUT_TYPES = {f'{NODE}/poses': 'geometry_msgs/msg/PoseArray',
                 f'{NODE}/estimates': 'shape_estimator_msgs/msg/ShapeEstimateArray',   # what shape-eval reads first
                 '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
 CERTIFIED_TYPES = {f'{NODE}/certified': 'shape_estimator_msgs/msg/ShapeEstimateArray'}   # background certificates
-STREAM_RATE_HZ, SWEEP_RATE_HZ = 5.0, 0.5
+STREAM_RATE_HZ, SWEEP_RATE_HZ = 10.0, 0.5
 
 
 def loopback_environment() -> dict:
