@@ -151,22 +151,50 @@ class NodeProcess:
         return code
 
 
-class Peer:
-    """The benchmark's own participant (private context, executor in a background thread):
-    the keypoint publisher and the output subscribers."""
+class Participant:
+    """A benchmark's own ROS participant: a private context and node, spun by an executor in a
+    background thread (:meth:`start` once the subscriptions exist), closed by :meth:`close`."""
 
-    def __init__(self):
+    def __init__(self, name: str):
         import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PolygonStamped, PoseArray
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile, qos_profile_sensor_data
         self._rclpy = rclpy
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node('bench_node_rate_peer', context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
         self.lock = threading.Lock()
+
+    def start(self):
+        from rclpy.executors import SingleThreadedExecutor
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True, name=f'{self.node.get_name()}_executor')
+        self._thread.start()
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+        try:
+            self.executor.spin()
+        except (ExternalShutdownException, KeyboardInterrupt):
+            pass
+
+    def close(self):
+        try:
+            self.executor.shutdown(timeout_sec=5.0)
+            self._thread.join(5.0)
+            self.node.destroy_node()
+        finally:
+            self._rclpy.try_shutdown(context=self.context)
+
+
+class Peer(Participant):
+    """The benchmark's participant: the keypoint publisher and the output subscribers."""
+
+    def __init__(self):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PolygonStamped, PoseArray
+        from rclpy.qos import QoSProfile, qos_profile_sensor_data
+        super().__init__('bench_node_rate_peer')
         self.poses = {}            # stamp ns -> arrival (monotonic)
         self.certificates = {}     # stamp ns -> (arrival, DiagnosticArray)
         self.other_outputs = 0     # outputs whose stamp is no frame of ours
@@ -176,17 +204,7 @@ class Peer:
         self.node.create_subscription(DiagnosticArray, f'/{NODE}/certificates', self._on_certificates, reliable)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, reliable)
         self.publisher = self.node.create_publisher(PolygonStamped, f'/{NODE}/keypoints', qos_profile_sensor_data)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True, name='bench_peer_executor')
-        self._thread.start()
-
-    def _spin(self):
-        from rclpy.executors import ExternalShutdownException
-        try:
-            self.executor.spin()
-        except (ExternalShutdownException, KeyboardInterrupt):
-            pass
+        self.start()
 
     @staticmethod
     def _stamp(message) -> int:
@@ -224,14 +242,6 @@ class Peer:
                 return True
             time.sleep(0.05)
         return False
-
-    def close(self):
-        try:
-            self.executor.shutdown(timeout_sec=5.0)
-            self._thread.join(5.0)
-            self.node.destroy_node()
-        finally:
-            self._rclpy.try_shutdown(context=self.context)
 
 
 def health_values(status) -> dict:

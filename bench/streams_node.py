@@ -15,12 +15,11 @@ entry of that message (matched by index = detection id) and, when one arrives, t
 from __future__ import annotations
 
 import tempfile
-import threading
 import time
 
 import numpy as np
 
-from bench.bench_node_rate import NodeProcess, health_values
+from bench.bench_node_rate import NodeProcess, Participant, health_values
 
 NODE = 'bench_streams_estimator'
 STARTUP_TIMEOUT_S = 60.0
@@ -29,25 +28,18 @@ CERTIFICATE_WAIT_S = 2.0        # then for the background certificate of its las
 PAUSE_S = 1.5                   # between streams: longer than the tracker's max_coast_s (1 s)
 
 
-class StreamPeer:
+class StreamPeer(Participant):
     """The benchmark's participant: the keypoint publisher (sensor-data QoS, as a detector) and
     reliable subscribers to the node's ~/estimates, ~/certified and /diagnostics."""
 
     def __init__(self, name: str = NODE):
-        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, qos_profile_sensor_data
         from sensor_msgs.msg import PointCloud2
 
         from msg_adapters import typed
-        self._rclpy = rclpy
+        super().__init__('bench_streams_peer')
         self.name = name
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('bench_streams_peer', context=self.context)
-        self.lock = threading.Lock()
         self.estimates = {}        # stamp ns -> (arrival, message)
         self.certified = {}        # (stamp ns, index) -> (arrival, entry)
         self.health = []           # (stamp ns, values) of our node
@@ -57,17 +49,7 @@ class StreamPeer:
         self.node.create_subscription(estimate_type, f'/{name}/certified', self._on_certified, reliable)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, reliable)
         self.publisher = self.node.create_publisher(PointCloud2, f'/{name}/keypoints', qos_profile_sensor_data)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True, name='bench_streams_peer')
-        self._thread.start()
-
-    def _spin(self):
-        from rclpy.executors import ExternalShutdownException
-        try:
-            self.executor.spin()
-        except (ExternalShutdownException, KeyboardInterrupt):
-            pass
+        self.start()
 
     def _on_estimates(self, message):
         from msg_adapters.typed import stamp_ns_of
@@ -103,14 +85,6 @@ class StreamPeer:
                 return True
             time.sleep(0.05)
         return False
-
-    def close(self):
-        try:
-            self.executor.shutdown(timeout_sec=5.0)
-            self._thread.join(5.0)
-            self.node.destroy_node()
-        finally:
-            self._rclpy.try_shutdown(context=self.context)
 
 
 class NodeSession:
