@@ -607,6 +607,8 @@ class EstimatorCore:
         if self._trackers is None or made_for[0] is not spec.models or made_for[1] != config:
             self._trackers = Trackers(spec.models, spec.config.intrinsics, config)   # new models: new tracks
             self._trackers_made_for = (spec.models, config)
+            with self._certify_lock:          # new tracks may take old track ids
+                self._track_certified_ns.clear()
         self._trackers.set_intrinsics(spec.config.intrinsics)
         pairs = self._trackers.associate(pending.stamp_ns, pending.frame.detections)
         detections = []
