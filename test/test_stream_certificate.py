@@ -5,7 +5,6 @@ did not compute: an SCS solve of the same problem (toy bases), the relaxation's 
 recomputed from the returned dual, and the objective at feasible points."""
 from __future__ import annotations
 
-import pickle
 from dataclasses import replace
 
 import numpy as np
@@ -15,6 +14,7 @@ from global_minimum import brute_force_minimum
 from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import Detection, Frame
 from shape_estimator.models import BasisModel, load_model
+from shape_estimator.parallel import ProcessPool
 from shape_estimator.perspective import CameraShapeSharp, DualStates
 from shape_estimator.pipeline import CertifyRequest, EstimationPipeline, PipelineConfig
 from shape_estimator.problem import NormalizedProblem, ShapeProblem
@@ -229,10 +229,14 @@ def test_certify_request_through_the_pipeline_matches_certify_estimate(car_estim
         assert np.allclose(result.camera.rotation, estimate.rotation) and result.suspect == estimate.suspect
         assert result.inliers == int(np.count_nonzero(estimate.weak.inliers))
     assert 'track 7' in pipeline.solver_for('car').dual_states
-    # A frame with such a detection crosses a process boundary (the node's background worker).
-    frame = Frame(1, 'camera', [certify_detection(item, estimate, 'track 7')])
-    copy = pickle.loads(pickle.dumps(frame))
-    assert copy.detections[0].certify.key == 'track 7'
+    # A frame with such a detection crosses to a worker process (the node's background certifier)
+    # and is certified there as here.
+    frame = Frame(1, 'camera', [certify_detection(item, estimate, 'track 8')])
+    with ProcessPool(1) as workers:
+        remote = workers.submit(pipeline, frame).result(timeout=120).results[0]
+    local = pipeline.process_detection(certify_detection(item, estimate, 'track 9'))
+    assert remote.ok and remote.certified == local.certified
+    assert remote.estimate.certificate.lower_bound == local.estimate.certificate.lower_bound
 
 
 def test_certify_request_needs_the_camera_solver(car_estimates):
