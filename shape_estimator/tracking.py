@@ -484,11 +484,17 @@ class FusionResult:
     relinearized: int = 0
 
 
-def _models_sum(terms, forgetting, prior, mean):
-    """The joint objective's model c^T Q c + 2 b^T c from the terms' models and the prior."""
+def _term_models(terms) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The terms' models stacked: information H_f (F, K, K), the shapes c_f they were taken at
+    (F, K), and their linear parts g_f - H_f c_f (F, K)."""
     information = np.array([term.information for term in terms])
-    linearized = (np.array([term.gradient for term in terms])
-                  - np.einsum('fij,fj->fi', information, np.array([term.coefficients for term in terms])))
+    at = np.array([term.coefficients for term in terms])
+    return information, at, np.array([term.gradient for term in terms]) - np.einsum('fij,fj->fi', information, at)
+
+
+def _models_sum(information, linearized, forgetting, prior, mean):
+    """The joint objective's model c^T Q c + 2 b^T c: the frames' models (stacked, see
+    :func:`_term_models`) weighed by their forgetting, and the prior toward ``mean``."""
     quadratic = prior * np.eye(len(mean)) + np.tensordot(forgetting, information, axes=1)
     return quadratic, -prior * mean + forgetting @ linearized
 
@@ -557,15 +563,9 @@ def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: flo
     mean = np.full(K, 1.0 / K)
     prior = fused_prior_weight(terms, K, shape_prior)
     forgetting = _forgetting(terms, half_life_s)
-    information = np.array([term.information for term in terms])
-    at = np.array([term.coefficients for term in terms])
-    linearized = np.array([term.gradient for term in terms]) - np.einsum('fij,fj->fi', information, at)
+    information, at, linearized = _term_models(terms)
     has_data = np.array([term.has_data for term in terms])
-
-    def model():
-        return (prior * np.eye(K) + np.tensordot(forgetting, information, axes=1),
-                -prior * mean + forgetting @ linearized)
-    quadratic, linear = model()
+    quadratic, linear = _models_sum(information, linearized, forgetting, prior, mean)
     c = simplex_qp(quadratic, linear, start=start)
     count = 0
     left = len(terms) if budget is None else int(budget)
@@ -581,7 +581,7 @@ def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: flo
             linearized[i] = term.gradient - term.information @ term.coefficients
         count += len(stale)
         left -= len(stale)
-        quadratic, linear = model()
+        quadratic, linear = _models_sum(information, linearized, forgetting, prior, mean)
         c = simplex_qp(quadratic, linear, start=c)
     mode = c
     noise_sq = pooled_noise_sq(terms, K)
@@ -701,7 +701,8 @@ def fuse_shape(terms, num_shapes: int, half_life_s: float = np.inf, start=None,
         return joint_fusion(terms, basis, image, half_life_s, start, shape_prior, estimator=estimator).coefficients
     prior = fused_prior_weight(terms, num_shapes, shape_prior)
     mean = np.full(num_shapes, 1.0 / num_shapes)
-    quadratic, linear = _models_sum(terms, _forgetting(terms, half_life_s), prior, mean)
+    information, _, linearized = _term_models(terms)
+    quadratic, linear = _models_sum(information, linearized, _forgetting(terms, half_life_s), prior, mean)
     c = simplex_qp(quadratic, linear, start=start)
     if estimator == 'mean':
         noise_sq = pooled_noise_sq(terms, num_shapes)
