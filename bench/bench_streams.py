@@ -74,7 +74,7 @@ from bench.bench_vs_pnp import (parse_list, shipped_models, shipped_node_paramet
                                 shipped_pipeline_config, write_results)
 from bench.common import RESULTS_DIR, format_table, machine_info  # noqa: E402
 from shape_estimator.detections import Detection, Frame  # noqa: E402
-from shape_estimator.evaluation import shape_error  # noqa: E402
+from shape_estimator.evaluation import CATASTROPHIC_DEG, shape_error  # noqa: E402
 from shape_estimator.pipeline import EstimationPipeline  # noqa: E402
 from shape_estimator.rotations import rotation_angle_deg  # noqa: E402
 from shape_estimator.synth import StreamConfig, generate_stream  # noqa: E402
@@ -93,7 +93,6 @@ DEFAULT_STREAMS, DEFAULT_DURATION_S = 3, 12.0
 QUICK_STREAMS, QUICK_DURATION_S = 1, 8.0
 BASELINE_SETTING = '1car_10hz'
 STREAM_OPTIONS = dict(camera='perspective', noise_px=1.0, missing_rate=0.0, outlier_region='image')
-CATASTROPHIC_DEG = 30.0
 FUSION_AGES_S = (1.0, 5.0)
 TARGETS = {'fused_over_single_max': 0.5, 'catastrophic_max_up_to_rate': 0.3, 'identity_switches_non_overlapping': 0}
 NODE_TARGETS = {'answered_fraction': 1.0, 'latency_p99_ms': 100.0, 'certified_gap_max_s': 1.0,

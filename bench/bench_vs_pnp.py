@@ -78,8 +78,8 @@ from bench.common import RESULTS_DIR, machine_info, write_json  # noqa: E402
 from msg_adapters.estimates import OK, WARN, level_of  # noqa: E402
 from shape_estimator.camera import Intrinsics  # noqa: E402
 from shape_estimator.detections import Detection  # noqa: E402
-from shape_estimator.evaluation import (DetectionRecord, EstimatedDetection, TruthDetection,  # noqa: E402
-                                        estimated_frame, evaluate_detection, shape_error)
+from shape_estimator.evaluation import (CATASTROPHIC_DEG, DetectionRecord, EstimatedDetection,  # noqa: E402
+                                        TruthDetection, estimated_frame, evaluate_detection, shape_error)
 from shape_estimator.models import load_model  # noqa: E402
 from shape_estimator.pipeline import EstimationPipeline, FrameResult, PipelineConfig, load_models  # noqa: E402
 from shape_estimator.synth import SceneConfig, generate_scene  # noqa: E402
@@ -100,7 +100,6 @@ PNP_OPTIONS = dict(flags=cv2.SOLVEPNP_AP3P, iterationsCount=1000, reprojectionEr
 WEAK_PNP_FOCAL_PX = 3.0e5             # weak views for PnP: this focal length, the object at f / s
 METHODS = ('pipeline', 'pnp_mean', 'pnp_oracle')
 PEER = 'pnp_mean'
-CATASTROPHIC_DEG = 30.0
 TARGETS = {
     'catastrophic_max_rate_up_to': 0.5,        # 0 catastrophic failures at rates <= this
     'catastrophic_peer_margin': 0.05,          # above it: no more than the peer's + 5 points
