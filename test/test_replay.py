@@ -120,11 +120,12 @@ def test_shape_bag_play_and_record_commands(peer, tmp_path):
         recorder.send_signal(signal.SIGINT)
         out, err = recorder.communicate(timeout=30)
     assert recorder.returncode == 0, err
+    messages = list(read_messages(recorded))
+    # Which messages came (the first and the last are the ones a race would lose).
+    assert [deserialize(m).data for m in messages] == [str(i) for i in range(10, 20)], (out, play.stderr)
     assert 'recorded 10 messages' in out.decode()
     info = bag_info(recorded)
     assert info.storage == 'sqlite3' and info.topics['/talk'].message_count == 10
-    messages = list(read_messages(recorded))
-    assert [deserialize(m).data for m in messages] == [str(i) for i in range(10, 20)]
     # Rate 2: 100 ms periods played in 50 ms (the median: the first message of a fresh reliable
     # connection can arrive late), 9 of them within 0.8 s.
     arrivals = np.array([m.timestamp_ns for m in messages]) / 1e6

@@ -442,6 +442,16 @@ class Player:
             if not self.loop:
                 return dict(self.published)
 
+    def wait_for_delivery(self, timeout_s: float = 5.0) -> bool:
+        """Wait until every reliable subscriber acknowledged all that was published (False on
+        timeout). A process that exits right after its last publish otherwise takes the messages
+        still unacknowledged with it."""
+        from rclpy.duration import Duration
+        deadline = time.monotonic() + timeout_s
+        acknowledged = [publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+                        for publisher in self.publishers.values()]
+        return all(acknowledged)
+
 
 # ---------------------------------------------------------------------------- record
 class Recorder:
@@ -709,6 +719,8 @@ def command_play(args) -> int:
             raise InputError(f'--wait-for-subscribers: not every topic had {args.wait_for_subscribers} subscribers '
                              f'after {args.wait_timeout:g} s')
         counts = player.play(progress=args.progress)
+        if not player.wait_for_delivery():
+            print('play: some subscribers did not acknowledge every message within 5 s', file=sys.stderr)
         print(f'published {sum(counts.values())} messages: '
               + ', '.join(f'{player.published_topic(t)} {n}' for t, n in counts.items()))
         return 0
