@@ -70,6 +70,7 @@ STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, nev
 WORKER_THREAD = 'shape_estimator_worker'
 BACKGROUND_NICENESS = 10   # the background certificate process runs on the cores the solves leave
 TRACK_CERTIFIED_KEPT = 1024  # tracks whose newest certified stamp is remembered
+FUSION_OVERDUE_PERIODS = 3  # while frames are solved, a track fuses only this many fusion periods behind
 # Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
 # delivers the answer of the shutdown transition (and its transition event).
 FINALIZED_LINGER_S = 0.25
@@ -628,7 +629,9 @@ class EstimatorCore:
             if track is None:
                 results.append(detection)
                 continue
-            update = self._trackers.update(track, pending.stamp_ns, detection.camera if detection.ok else None)
+            # The last fused shape: the fusion itself runs while the worker waits (_fuse_idle).
+            update = self._trackers.update(track, pending.stamp_ns, detection.camera if detection.ok else None,
+                                           fuse=False)
             changes = {'track_id': str(update.track_id)}
             if detection.ok and update.fused_coefficients is not None:
                 fused = np.asarray(update.fused_coefficients, dtype=float)
@@ -641,14 +644,27 @@ class EstimatorCore:
             results.append(dataclasses.replace(detection, **changes))
         return dataclasses.replace(result, results=results)
 
+    def _fusion_lag_s(self, solving: bool) -> float | None:
+        """The lag a track's fusion needs before the idle worker runs it (None: none due).
+        While frames are being solved, only a fusion overdue by FUSION_OVERDUE_PERIODS: a
+        fusion (10-20 ms) started just before a solve ends would delay that frame's estimate."""
+        if self._trackers is None:
+            return None
+        lag = FUSION_OVERDUE_PERIODS * self._trackers.config.fusion_period_s if solving else 0.0
+        return lag if self._trackers.fusion_due(lag) else None
+
     def _work(self):
         while not self._stop.is_set():
             with self._lock:
-                while not self._frames and not self._stop.is_set():
+                while not self._frames and not self._stop.is_set() and self._fusion_lag_s(False) is None:
                     self._lock.wait(0.2)
                 if self._stop.is_set():
                     return
-                (pending, spec, pipeline, values), = self._take()
+                taken = self._take()
+            if not taken:                     # idle: fuse the tracks' shapes (one per turn)
+                self._trackers.fuse_next()
+                continue
+            (pending, spec, pipeline, values), = taken
             if values['debug_solve_delay_s'] > 0:
                 time.sleep(values['debug_solve_delay_s'])     # emulates a solve: not interruptible
                 if self._stop.is_set():
@@ -672,8 +688,12 @@ class EstimatorCore:
 
         while True:
             with self._lock:
+                fuse_lag_s = None
                 while not (self._stop.is_set() or self._pool.failed or (in_flight and in_flight[0][0].done())
                            or (self._frames and len(in_flight) < processes)):
+                    fuse_lag_s = self._fusion_lag_s(solving=bool(in_flight))
+                    if fuse_lag_s is not None:
+                        break
                     self._lock.wait(0.2)
                 if self._stop.is_set():
                     break
@@ -695,6 +715,8 @@ class EstimatorCore:
                     self._fail_frame(pending, f'frame failed: {type(error).__name__}: {error}', spec, values)
                     continue
                 self._publish_result(result, pending, spec, values)
+            if fuse_lag_s is not None:        # nothing to submit or publish: fuse one track's shape
+                self._trackers.fuse_next(fuse_lag_s)
         for future, *_ in in_flight:
             future.cancel()
 
@@ -843,24 +865,33 @@ class EstimatorCore:
                 del self._track_certified_ns[next(iter(self._track_certified_ns))]
 
     def _publish_messages(self, result, pending: PendingFrame, spec: PipelineSpec, values):
+        """The frame's outputs; each message is built only when its topic has a subscriber
+        (building them all costs milliseconds of the next frame's latency)."""
         stamp_ns = pending.stamp_ns
         num_coefficients = max(model.shapes.shape[0] for model in spec.models.values())
-        self._publish(self._poses, estimate_messages.poses_message(result, stamp_ns))
-        self._publish(self._coefficients, estimate_messages.coefficients_message(result, num_coefficients))
-        self._publish(self._certificates, estimate_messages.certificates_message(result, stamp_ns, self._name_prefix))
+        self._publish(self._poses, lambda: estimate_messages.poses_message(result, stamp_ns))
+        self._publish(self._coefficients, lambda: estimate_messages.coefficients_message(result, num_coefficients))
+        self._publish(self._certificates,
+                      lambda: estimate_messages.certificates_message(result, stamp_ns, self._name_prefix))
         frame_stamp_ns = result.stamp_ns if result.stamp_ns is not None else stamp_ns
         self._note_track_certified(frame_stamp_ns, [r.track_id for r in result.results if r.certified])
         with self._certify_lock:
             track_certified_ns = dict(self._track_certified_ns)
-        self._publish(self._estimates, typed_messages.estimates_message(result, stamp_ns,
-                                                                        spec.config.coefficient_output,
-                                                                        track_certified_ns))
+        self._publish(self._estimates, lambda: typed_messages.estimates_message(
+            result, stamp_ns, spec.config.coefficient_output, track_certified_ns))
         if values['publish_markers']:
             edges = {category: model.edges for category, model in spec.models.items()}
-            self._publish(self._markers, estimate_messages.markers_message(result, stamp_ns, edges,
-                                                                           values['marker_scale']))
+            self._publish(self._markers, lambda: estimate_messages.markers_message(result, stamp_ns, edges,
+                                                                                   values['marker_scale']))
 
     def _publish(self, publisher, message):
+        """Publish ``message`` (or what calling it builds, when the topic has a subscriber),
+        unless the node is stopping."""
+        if callable(message):
+            with self._publish_lock:          # a stopped node's publishers may be destroyed
+                if self._stop.is_set() or not self.node.context.ok() or publisher.get_subscription_count() == 0:
+                    return
+            message = message()
         with self._publish_lock:
             if self._stop.is_set() or not self.node.context.ok():
                 return

@@ -68,7 +68,9 @@ forever). Frames whose estimate is suspect (CameraEstimate.suspect non-empty) or
 inconsistent with the track are not fused. The fusion is re-run at most every
 ``fusion_period_s`` of stream time (the frames in between enter it at the next run; their
 updates carry the last fused shape): a shape that never changes needs no re-estimate 30 times
-a second, and each costs milliseconds on the node's publishing path. It is minimized by Gauss-Newton with the poses
+a second, and each costs milliseconds. The node keeps it off its publishing path altogether:
+its updates carry the last fused shape (``update(fuse=False)``) and it fuses the tracks that
+are due while it waits for the solvers (:meth:`Trackers.fuse_next`). It is minimized by Gauss-Newton with the poses
 eliminated: each frame enters with the Schur-complement model of its data term in c at its
 pose, D_f(c_f + d) ~ D_f(c_f) + 2 g_f^T d + d^T H_f d (CameraEstimate.shape_gradient,
 shape_information at the frame's own estimate at first), the sum of the models plus the
@@ -778,16 +780,38 @@ class Track:
         return self.poses[-1][2] if self.poses else None
 
     @property
+    def fusion_lag_s(self) -> float:
+        """How far (stream time) the newest fused frame is ahead of the last fusion: 0 when the
+        fused shape is up to date, inf when frames wait and none was fused yet."""
+        if self._fused_valid or not self.terms:
+            return 0.0
+        if self._fused is None or self._fused_at_s is None:
+            return np.inf
+        return max(self.terms[-1].stamp_s - self._fused_at_s, 0.0)
+
+    @property
+    def fusion_due(self) -> bool:
+        """Whether :attr:`fused_coefficients` would re-estimate the shape now: frames entered
+        since the last fusion, and ``fusion_period_s`` of their stamps passed since it (or none
+        was fused yet)."""
+        return not self._fused_valid and self.fusion_lag_s >= self._tracker.config.fusion_period_s - 1e-6
+
+    @property
+    def last_fused(self) -> np.ndarray | None:
+        """The shape of the last fusion as it is, without re-estimating it (None before one)."""
+        return None if self._fused is None else self._fused.copy()
+
+    @property
     def fused_coefficients(self) -> np.ndarray | None:
         """The shape fused over the track's frames (None before one was fused). Re-estimated at
-        most every ``fusion_period_s`` of the frames' stamps (about 9 ms of CPU each for a full
-        window: the node does it for every track on its publishing path); in between, the last
-        fused shape."""
+        most every ``fusion_period_s`` of the frames' stamps (about 10-20 ms of CPU each for a
+        full window); in between, the last fused shape. A caller with a deadline (the node)
+        takes updates without it (``Tracker.update(fuse=False)``) and fuses when idle
+        (:meth:`Trackers.fuse_next`)."""
         if not self._fused_valid:
+            if not self.fusion_due:
+                return self.last_fused
             config = self._tracker.config
-            if (self._fused is not None and self._fused_at_s is not None and self.terms
-                    and self.terms[-1].stamp_s - self._fused_at_s < config.fusion_period_s - 1e-6):
-                return self._fused.copy()
             result = joint_fusion(self.terms, self._tracker.basis, self._tracker.image, config.fusion_half_life_s,
                                   start=self._fused_mode, shape_prior=config.shape_prior,
                                   estimator=config.fused_estimate, budget=RELINEARIZE_BUDGET,
@@ -802,8 +826,9 @@ class Track:
 
     @property
     def shape_coefficients(self) -> np.ndarray | None:
-        """The best shape the track has: fused, else the last accepted estimate's."""
-        fused = self.fused_coefficients
+        """The best shape the track has: the last fused (not re-estimated here: predictions stay
+        cheap), else the last accepted estimate's."""
+        fused = self.last_fused
         return fused if fused is not None else self.coefficients
 
     # ------------------------------------------------------------------ prediction
@@ -1034,14 +1059,19 @@ class Tracker:
         return [(int(i), tracks[j]) for i, j in zip(rows, columns) if cost[i, j] < _INFEASIBLE]
 
     # ------------------------------------------------------------------ estimates
-    def update(self, track: Track, stamp_ns, estimate) -> TrackUpdate:
+    def update(self, track: Track, stamp_ns, estimate, fuse: bool = True) -> TrackUpdate:
         """Take the estimate of ``track``'s detection at ``stamp_ns`` (a CameraEstimate, or any
         object with rotation, position, coefficients, suspect, shape_information,
-        shape_gradient, prior_weight; None when the solve failed)."""
+        shape_gradient, prior_weight; None when the solve failed). ``fuse``: re-estimate the
+        fused shape now if it is due; else the update carries the last fused shape and the
+        fusion waits for :attr:`Track.fused_coefficients` or :meth:`Trackers.fuse_next`."""
         track.updates += 1
         detection = track._frames.pop(stamp_ns, None)
+
+        def fused_shape():
+            return track.fused_coefficients if fuse else track.last_fused
         if estimate is None:
-            return TrackUpdate(track.track_id, track.state, '', False, False, track.fused_coefficients)
+            return TrackUpdate(track.track_id, track.state, '', False, False, fused_shape())
         track.estimates += 1
         stamp_s = _seconds(stamp_ns)
         rotation = np.asarray(estimate.rotation, dtype=float)
@@ -1082,7 +1112,7 @@ class Tracker:
                                           None if keypoints is None else np.asarray(estimate.position, dtype=float)))
             track._fused_valid = False
             fused = True
-        return TrackUpdate(track.track_id, track.state, status, fused, adopted, track.fused_coefficients)
+        return TrackUpdate(track.track_id, track.state, status, fused, adopted, fused_shape())
 
 
     def _frame_data(self, estimate, detection) -> tuple:
@@ -1153,8 +1183,24 @@ class Trackers:
                 pairs[i] = pair
         return pairs
 
-    def update(self, track: Track, stamp_ns, estimate) -> TrackUpdate:
-        return self.trackers[track.category].update(track, stamp_ns, estimate)
+    def update(self, track: Track, stamp_ns, estimate, fuse: bool = True) -> TrackUpdate:
+        return self.trackers[track.category].update(track, stamp_ns, estimate, fuse)
+
+    def fusion_due(self, min_lag_s: float = 0.0) -> list:
+        """The tracks whose fusion is due and at least ``min_lag_s`` behind (stream time),
+        the farthest behind first."""
+        due = [track for track in self.tracks if track.alive and track.fusion_due and track.fusion_lag_s >= min_lag_s]
+        return sorted(due, key=lambda track: -track.fusion_lag_s)
+
+    def fuse_next(self, min_lag_s: float = 0.0) -> bool:
+        """Re-estimate the fused shape of the track farthest behind (see :meth:`fusion_due`);
+        False when none is due. The node calls it while it is idle, so that fusing costs no
+        estimate its latency."""
+        due = self.fusion_due(min_lag_s)
+        if not due:
+            return False
+        due[0].fused_coefficients               # the property fuses when due
+        return True
 
     @property
     def tracks(self) -> list:

@@ -716,3 +716,41 @@ def fused_table(trajectories=('pass', 'turn', 'stop_and_go'), seeds=range(10)):
 
 if __name__ == '__main__':                                  # PYTHONPATH=. python test/test_tracking.py
     fused_table()
+
+
+def test_deferred_fusion_is_the_inline_fusion_one_update_later():
+    """The node's route: updates without fusing (fuse=False carry the last fused shape), then
+    Trackers.fuse_next while idle. After fuse_next the shape is exactly the one the inline
+    update computed, and fuse_next takes the track farthest behind first."""
+    stream = generate_stream(CAR, StreamConfig(trajectory='pass', cars=2, duration_s=3.0, rate_hz=10.0,
+                                               outlier_rate=0.2, noise_px=1.0), seed=4)
+    solver = shipped_solver()
+    inline = Trackers({'car': CAR}, INTRINSICS)
+    deferred = Trackers({'car': CAR}, INTRINSICS)
+    compared = carried = 0
+    for frame in stream.frames[:25]:
+        detections = detections_of(frame)
+        pairs = inline.associate(stamp_ns(frame), detections)
+        twins = deferred.associate(stamp_ns(frame), detections)
+        for (_, track), (_, twin), item in zip(pairs, twins, frame.detections):
+            assert track.track_id == twin.track_id
+            hint = track.prediction(stamp_ns(frame))
+            estimate = solve(solver, item, [hint] if hint is not None else [])
+            before = twin.last_fused
+            update = inline.update(track, stamp_ns(frame), estimate)
+            late = deferred.update(twin, stamp_ns(frame), estimate, fuse=False)
+            # fuse=False: the last fused shape, as it was before this update
+            assert (late.fused_coefficients is None) == (before is None)
+            if before is not None:
+                np.testing.assert_array_equal(late.fused_coefficients, before)
+                carried += 1
+        lags = [t.fusion_lag_s for t in deferred.fusion_due()]
+        assert lags == sorted(lags, reverse=True)
+        while deferred.fuse_next():
+            pass
+        assert not deferred.fusion_due()
+        for track, twin in zip(inline.tracks, deferred.tracks):
+            if track.last_fused is not None:
+                np.testing.assert_allclose(twin.last_fused, track.last_fused, rtol=0, atol=1e-12)
+                compared += 1
+    assert compared >= 20 and carried >= 20, (compared, carried)
