@@ -166,7 +166,8 @@ PARAMETERS = {
                               1e-6, 1e6, 0.05),
     'diagnostics_period_s': _floating('Period of the health report on /diagnostics.', 0.1, 3600.0, 1.0, True),
     'log_throttle_s': _floating('Least time between two log lines about bad input.', 0.0, 3600.0, 5.0),
-    'debug_solve_delay_s': _floating('Test aid: sleep this long before each frame to emulate a slow solver.',
+    'debug_solve_delay_s': _floating('Test aid: sleep this long before each frame (with solver processes: each '
+                                     "detection's job) to emulate a slow solver.",
                                      0.0, 60.0, 0.0),
     'debug_certify_delay_s': _floating('Test aid: sleep this long before each background certificate to emulate '
                                        'a slow certifier.', 0.0, 60.0, 0.0),

@@ -533,20 +533,19 @@ class ProcessPool:
         return future
 
     def submit_split(self, pipeline, frame: Frame, delay_s: float = 0.0) -> concurrent.futures.Future:
-        """As :meth:`submit`, with the frame's detections dealt over the workers (detection j to
-        part j mod parts, as many parts as workers and detections) and solved side by side: a
-        frame of three cars waits for the slowest part, not for the sum of its solves. The
-        Future's FrameResult has the detections' results in the frame's order and the longest
-        part's process_ms; it fails as the first part that fails."""
-        parts = min(len(self._slots), len(frame.detections))
-        if parts <= 1:
+        """As :meth:`submit`, with the frame's detections solved side by side: each detection
+        is a job of its own, and a worker that is done takes the next, so a frame of three cars
+        on two workers waits for about the slowest two solves, whichever detections are slow
+        (dealing them into two fixed halves waited for the slower half). The Future's
+        FrameResult has the detections' results in the frame's order and the longest job's
+        process_ms; it fails as the first job that fails."""
+        if len(self._slots) <= 1 or len(frame.detections) <= 1:
             return self.submit(pipeline, frame, delay_s)
-        dealt = [list(range(part, len(frame.detections), parts)) for part in range(parts)]
-        futures = [self.submit(pipeline, dataclasses.replace(frame, detections=[frame.detections[j] for j in indices]),
-                               delay_s) for indices in dealt]
+        futures = [self.submit(pipeline, dataclasses.replace(frame, detections=[detection]), delay_s)
+                   for detection in frame.detections]
         combined = concurrent.futures.Future()
         combined.set_running_or_notify_cancel()
-        remaining = [parts]
+        remaining = [len(futures)]
         lock = threading.Lock()
 
         def part_done(_):
@@ -556,13 +555,10 @@ class ProcessPool:
                     return
             try:
                 results = [future.result() for future in futures]
-            except BaseException as error:   # noqa: B902 - the frame fails as its part did
+            except BaseException as error:   # noqa: B902 - the frame fails as its job did
                 combined.set_exception(error)
                 return
-            merged = [None] * len(frame.detections)
-            for indices, result in zip(dealt, results):
-                for j, detection_result in zip(indices, result.results):
-                    merged[j] = detection_result
+            merged = [detection_result for result in results for detection_result in result.results]
             combined.set_result(dataclasses.replace(results[0], results=merged,
                                                     process_ms=max(r.process_ms for r in results)))
         for future in futures:

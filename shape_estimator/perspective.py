@@ -205,27 +205,34 @@ def image_jacobian(rotation, position, coefficients, basis, image: ImageModel, w
     """(2 n, 6 [+ K]) Jacobian of the pixels pi(R S_i(c) + p) of the n points of ``basis``
     (K, n, 3) in (omega, p[, c]), R <- exp([omega]_x) R: d X / d omega = -[R S_i]_x,
     d X / d p = I, d X / d c_k = R B_ki, through d pi / d X (and, under weak perspective, the
-    shared depth p_z)."""
+    shared depth p_z).
+
+    Written out per row (the inner loop of :func:`refine`, where numpy's per-call overhead on
+    arrays of about 20 points is most of the cost): the rows of d pi / d X are
+    a_u = (fx / Z, 0, -fx X / Z^2) and a_v = (0, fy / Z, -fy Y / Z^2), and a^T (-[v]_x) = (v x a)^T."""
     fx, fy = image.intrinsics.fx, image.intrinsics.fy
-    RS = np.tensordot(coefficients, basis, axes=1) @ np.asarray(rotation).T
+    rotation = np.asarray(rotation, dtype=float)
+    basis = np.asarray(basis, dtype=float)
+    K, n = basis.shape[:2]
+    flat = basis.reshape(K, 3 * n)
+    RS = (np.asarray(coefficients, dtype=float) @ flat).reshape(n, 3) @ rotation.T
     X = RS + position
-    n = len(X)
-    inv_z = 1.0 / image.depths(X, position)
-    dpi = np.zeros((n, 2, 3))
-    dpi[:, 0, 0] = fx * inv_z
-    dpi[:, 1, 1] = fy * inv_z
-    dpi_dp = dpi.copy()
-    dpi_dp[:, :, 2] = np.column_stack([-fx * X[:, 0], -fy * X[:, 1]]) * (inv_z ** 2)[:, None]
-    if not image.weak:                       # the depth is Z_i = X_z (pinhole) or p_z (weak)
-        dpi = dpi_dp
-    skew = np.zeros((n, 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = RS[:, 2], -RS[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = -RS[:, 2], RS[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = RS[:, 1], -RS[:, 0]
-    blocks = [np.einsum('nij,njk->nik', dpi, skew), dpi_dp]
+    inv_z = 1.0 / (np.full(n, float(position[2])) if image.weak else X[:, 2])
+    alpha, gamma = fx * inv_z, fy * inv_z                  # d u / d X_x, d v / d X_y
+    beta, delta = -alpha * X[:, 0] * inv_z, -gamma * X[:, 1] * inv_z   # d / d Z (pinhole: X_z; weak: p_z)
+    # The depth enters the rotation and shape columns only through a pinhole's X_z.
+    beta_x, delta_x = (np.zeros(n), np.zeros(n)) if image.weak else (beta, delta)
+    jac = np.empty((n, 2, 6 + (K if with_shape else 0)))
+    v0, v1, v2 = RS[:, 0], RS[:, 1], RS[:, 2]
+    jac[:, 0, 0], jac[:, 0, 1], jac[:, 0, 2] = v1 * beta_x, v2 * alpha - v0 * beta_x, -v1 * alpha
+    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = v1 * delta_x - v2 * gamma, -v0 * delta_x, v0 * gamma
+    jac[:, 0, 3], jac[:, 0, 4], jac[:, 0, 5] = alpha, 0.0, beta
+    jac[:, 1, 3], jac[:, 1, 4], jac[:, 1, 5] = 0.0, gamma, delta
     if with_shape:
-        blocks.append(np.einsum('nij,njk->nik', dpi, np.einsum('ij,knj->nik', rotation, basis)))
-    return np.concatenate(blocks, axis=2).reshape(2 * n, -1)
+        RB = (basis.reshape(K * n, 3) @ rotation.T).reshape(K, n, 3)
+        jac[:, 0, 6:] = (RB[:, :, 0] * alpha + RB[:, :, 2] * beta_x).T
+        jac[:, 1, 6:] = (RB[:, :, 1] * gamma + RB[:, :, 2] * delta_x).T
+    return jac.reshape(2 * n, -1)
 
 
 def shape_information(fit: PerspectiveFit, weights, basis, image: ImageModel) -> tuple[np.ndarray, np.ndarray]:

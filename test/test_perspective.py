@@ -371,3 +371,31 @@ def test_bad_options_name_the_option():
         CameraShapeSharp(CAR.shapes, noise_bound=10.0, shape_prior=-1.0)
     with pytest.raises(ProblemError, match='noise_bound'):
         CameraShapeSharp(CAR.shapes, noise_bound=0.0)
+
+
+@pytest.mark.parametrize('weak', [False, True])
+def test_image_jacobian_matches_finite_differences(weak):
+    """image_jacobian against central differences of the projected pixels, in the rotation's
+    tangent (R <- exp([omega]_x) R), the position and the coefficients."""
+    from shape_estimator.perspective import image_jacobian
+    rng = np.random.default_rng(3)
+    image = ImageModel.weak_perspective() if weak else ImageModel(Intrinsics(1000.0, 980.0, 640.0, 360.0))
+    basis = rng.normal(size=(4, 7, 3))
+    coefficients = rng.dirichlet(np.ones(4))
+    rotation = exp_so3(rng.normal(size=3))
+    position = np.array([0.4, -0.3, 9.0]) if not weak else np.array([320.0, 240.0, 80.0])
+
+    def pixels(omega, p, c):
+        return perspective_residuals(exp_so3(omega) @ rotation, p, metric_shape(basis, c), np.zeros((7, 2)),
+                                     image).ravel()
+    x0 = np.concatenate([np.zeros(3), position, coefficients])
+    numeric = np.zeros((14, 10))
+    for j in range(10):
+        step = np.zeros(10)
+        step[j] = 1e-6 * max(1.0, abs(x0[j]))
+        plus, minus = x0 + step, x0 - step
+        numeric[:, j] = (pixels(plus[:3], plus[3:6], plus[6:]) - pixels(minus[:3], minus[3:6], minus[6:])) / (2 * step[j])
+    analytic = image_jacobian(rotation, position, coefficients, basis, image)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-6, atol=1e-6 * np.max(np.abs(numeric)))
+    np.testing.assert_array_equal(image_jacobian(rotation, position, coefficients, basis, image, with_shape=False),
+                                  analytic[:, :6])
