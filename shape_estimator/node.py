@@ -70,6 +70,7 @@ STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, nev
 WORKER_THREAD = 'shape_estimator_worker'
 BACKGROUND_NICENESS = 10   # the background certificate process runs on the cores the solves leave
 TRACK_CERTIFIED_KEPT = 1024  # tracks whose newest certified stamp is remembered
+FRAMES_IN_FLIGHT_PER_PROCESS = 2   # frames handed to the solver processes at once, per process
 FUSION_OVERDUE_PERIODS = 3  # while frames are solved, a track fuses only this many fusion periods behind
 # Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
 # delivers the answer of the shutdown transition (and its transition event).
@@ -678,10 +679,14 @@ class EstimatorCore:
             self._publish_result(result, pending, spec, values)
 
     def _work_in_processes(self):
-        """Keep up to solver_processes frames in the worker processes; publish the oldest as soon
-        as it is done (frames stay in order: a consumer sees increasing stamps)."""
+        """Keep up to FRAMES_IN_FLIGHT_PER_PROCESS x solver_processes frames in the worker
+        processes; publish the oldest as soon as it is done (frames stay in order: a consumer
+        sees increasing stamps)."""
         in_flight = collections.deque()      # (future, pending, spec, values), oldest first
-        processes = self._pool.processes
+        # More frames than processes: while the oldest frame's solve is slow (a new track: the
+        # full search), the other processes go on with the next frames instead of waiting
+        # with their finished ones for the oldest to be published.
+        limit = FRAMES_IN_FLIGHT_PER_PROCESS * self._pool.processes
 
         def wake(_future):
             with self._lock:
@@ -691,7 +696,7 @@ class EstimatorCore:
             with self._lock:
                 fuse_lag_s = None
                 while not (self._stop.is_set() or self._pool.failed or (in_flight and in_flight[0][0].done())
-                           or (self._frames and len(in_flight) < processes)):
+                           or (self._frames and len(in_flight) < limit)):
                     fuse_lag_s = self._fusion_lag_s(solving=bool(in_flight))
                     if fuse_lag_s is not None:
                         break
@@ -700,7 +705,7 @@ class EstimatorCore:
                     break
                 if self._pool.failed:
                     raise RuntimeError(f'the solver processes cannot be restarted: {self._pool.failed}')
-                for pending, spec, _, values in self._take(processes - len(in_flight)):
+                for pending, spec, _, values in self._take(limit - len(in_flight)):
                     future = self._pool.submit_split(spec, pending.frame, values['debug_solve_delay_s'])
                     in_flight.append((future, pending, spec, values))
                     future.add_done_callback(wake)
