@@ -473,7 +473,9 @@ class CameraEstimate:
     truncated cost eq. (27) of the final fit over all visible keypoints plus its prior;
     shape_information, shape_gradient: the data term's model in c at the estimate
     (:func:`shape_information`), for fusing frames of one object; prior_weight: the prior's
-    weight in the final fit (pixels^2 per unit coefficient^2).
+    weight in the final fit (pixels^2 per unit coefficient^2); shape_weights: the keypoints'
+    weights in that data term (the inliers' weights in the solve, 0 elsewhere), with which a
+    fusion re-linearizes the frame.
     """
 
     rotation: np.ndarray
@@ -491,6 +493,7 @@ class CameraEstimate:
     shape_information: np.ndarray | None = None
     shape_gradient: np.ndarray | None = None
     prior_weight: float = 0.0
+    shape_weights: np.ndarray | None = None
 
 
 class DualStates:
@@ -826,7 +829,8 @@ class CameraShapeSharp:
         rms = float(np.sqrt(np.mean(fit.residual_norms_sq()[inliers]))) if np.any(inliers) else float('inf')
         certified, _ = self._certified(weak_problem, weak)
         weak = replace(certified, solve_time_s=time.perf_counter() - start)
-        information, gradient = shape_information(fit, np.where(inliers, problem.weights, 0.0), self.basis, camera)
+        data_weights = np.where(inliers, problem.weights, 0.0)
+        information, gradient = shape_information(fit, data_weights, self.basis, camera)
         weak_position = fit.position
         if not camera.weak and np.count_nonzero(inliers) >= 3:
             weak_position = weak_perspective_position(fit.rotation, shape[inliers], problem.keypoints[inliers],
@@ -834,7 +838,7 @@ class CameraShapeSharp:
         return CameraEstimate(fit.rotation, fit.position, fit.coefficients, float(scale), translation, weak,
                               best.source,
                               suspect, rms, weak_position, self.intrinsics is not None, best.cost,
-                              information, gradient, prior_weight)
+                              information, gradient, prior_weight, data_weights)
 
     def certify_estimate(self, keypoints, weights, estimate: CameraEstimate, dual_state=None):
         """Certify an estimate published earlier (e.g. by :meth:`solve` on these keypoints, in

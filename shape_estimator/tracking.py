@@ -735,7 +735,7 @@ class Track:
         self.pending = []                                # consecutive inconsistent (stamp_s, rotation, position)
         self.coefficients = None                         # the last accepted estimate's
         self.terms = deque(maxlen=config.fusion_window)
-        self._frames = {stamp_ns: (self.last_keypoints, np.asarray(detection.scores, dtype=float))}
+        self._frames = {stamp_ns: self.last_keypoints}   # stamp -> keypoints, until its estimate is back
         self.updates = 0
         self.estimates = 0
         self._fused = None
@@ -756,10 +756,9 @@ class Track:
         return self.state == CONFIRMED
 
     def _remember(self, stamp_ns, detection, keep: int = 64) -> None:
-        """The keypoints and scores of the detection associated at ``stamp_ns``, for the
-        fusion once its estimate is back (the ``keep`` newest frames in flight at most)."""
-        self._frames[stamp_ns] = (np.asarray(detection.keypoints, dtype=float),
-                                  np.asarray(detection.scores, dtype=float))
+        """The keypoints of the detection associated at ``stamp_ns``, for the fusion once its
+        estimate is back (the ``keep`` newest frames in flight at most)."""
+        self._frames[stamp_ns] = np.asarray(detection.keypoints, dtype=float)
         while len(self._frames) > keep:
             del self._frames[next(iter(self._frames))]
 
@@ -1066,7 +1065,7 @@ class Tracker:
         fused shape now if it is due; else the update carries the last fused shape and the
         fusion waits for :attr:`Track.fused_coefficients` or :meth:`Trackers.fuse_next`."""
         track.updates += 1
-        detection = track._frames.pop(stamp_ns, None)
+        keypoints_seen = track._frames.pop(stamp_ns, None)
 
         def fused_shape():
             return track.fused_coefficients if fuse else track.last_fused
@@ -1103,7 +1102,7 @@ class Tracker:
         if (not status and not getattr(estimate, 'suspect', '') and information is not None and gradient is not None
                 and np.all(np.isfinite(information)) and np.all(np.isfinite(gradient))):
             residual_sq, inliers = _residuals_of(estimate)
-            keypoints, weights = self._frame_data(estimate, detection)
+            keypoints, weights = self._frame_data(estimate, keypoints_seen)
             track.terms.append(FusionTerm(stamp_s, np.asarray(estimate.coefficients, dtype=float),
                                           np.asarray(information, dtype=float), np.asarray(gradient, dtype=float),
                                           float(getattr(estimate, 'prior_weight', 0.0)), residual_sq, inliers,
@@ -1115,34 +1114,19 @@ class Tracker:
         return TrackUpdate(track.track_id, track.state, status, fused, adopted, fused_shape())
 
 
-    def _frame_data(self, estimate, detection) -> tuple:
+    def _frame_data(self, estimate, keypoints) -> tuple:
         """(keypoints, weights) of the frame's data term for the fusion to re-linearize: the
-        detection's keypoints (the ones associated at the estimate's stamp) with the estimate's
-        inliers weighted 1 (binary weights) or by their scores, whichever reproduces the
-        estimate's own shape model (shape_information at its pose and shape) -- else (None,
+        detection's keypoints (the ones associated at the estimate's stamp) with the weights the
+        solver's shape model was taken with (CameraEstimate.shape_weights) -- else (None,
         None): the frame enters with its own model."""
-        inliers = getattr(getattr(estimate, 'weak', None), 'inliers', None)
-        if detection is None or inliers is None:
+        weights = getattr(estimate, 'shape_weights', None)
+        if keypoints is None or weights is None:
             return None, None
-        keypoints, scores = detection
-        inliers = np.asarray(inliers, dtype=bool)
-        if inliers.shape != (self.num_keypoints,) or not np.all(np.isfinite(keypoints[inliers])):
+        weights = np.asarray(weights, dtype=float)
+        used = weights > 0
+        if weights.shape != (self.num_keypoints,) or not np.any(used) or not np.all(np.isfinite(keypoints[used])):
             return None, None
-        keypoints = np.where(inliers[:, None], keypoints, 0.0)
-        reference = np.asarray(estimate.shape_information, dtype=float)
-        scale = max(float(np.max(np.abs(reference))), 1e-300)
-        for weights in (inliers.astype(float), np.where(inliers, scores, 0.0)):
-            if not np.any(weights > 0):
-                continue
-            gathered = _gathered(self.basis, keypoints[None], weights[None])
-            _, gram, gradient = _frames_model(np.asarray(estimate.rotation, dtype=float)[None],
-                                              np.asarray(estimate.position, dtype=float)[None],
-                                              np.asarray(estimate.coefficients, dtype=float), gathered[2],
-                                              gathered[0], gathered[1], self.image)
-            information = _schur(gram, gradient)[0][0]
-            if np.all(np.isfinite(information)) and np.max(np.abs(information - reference)) <= 1e-4 * scale:
-                return keypoints, weights
-        return None, None
+        return np.where(used[:, None], keypoints, 0.0), weights
 
 
 def _residuals_of(estimate) -> tuple[float, int]:
