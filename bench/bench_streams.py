@@ -1,4 +1,4 @@
-"""Smooth car streams through the pipeline and the tracker (issue 16), first version: in this
+"""Smooth car streams through the pipeline and the tracker, first version: in this
 process, one core, frames processed in order, no node.
 
 Streams (shape_estimator.synth.generate_stream on config/models/car.yaml, perspective camera

@@ -1,4 +1,4 @@
-"""Certify a candidate instead of solving the SDP blind (issue 8's dual-certificate route).
+"""Certify a candidate instead of solving the SDP blind (the dual-certificate route).
 
 The certificate is the one of Theorem 8 (Yang & Carlone 2020): a dual (SOS) point of the
 relaxation whose value equals the candidate's objective, i.e. a zero relative gap, eq. (24).

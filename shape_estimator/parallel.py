@@ -22,7 +22,7 @@ BLAS thread pools: ``threads`` > 0 (default 1) sets OPENBLAS_NUM_THREADS, OMP_NU
 MKL_NUM_THREADS and BLIS_NUM_THREADS in the environment each worker is spawned with (read by
 every BLAS library when it loads) and sets the loaded OpenBLAS libraries again in the worker
 (:func:`limit_blas_threads`). The matrices are small: with two workers on two cores, a second
-BLAS thread per process costs CPU and gains nothing (issue 15).
+BLAS thread per process costs CPU and gains nothing.
 
 Frames and results cross the process boundary through multiprocessing pipes (pickled, between
 this process and the workers it spawned; nothing read from a file or the network is

@@ -320,8 +320,8 @@ def generate_scene(model_or_basis, config: SceneConfig | None = None, rng=None) 
 
 
 # ---------------------------------------------------------------------------- streams
-# Smooth trajectories of cars on a road seen by a fixed camera: what a camera stream looks like
-# (issue 16). Everything below is additional; generate_scene and its draw order are unchanged.
+# Smooth trajectories of cars on a road seen by a fixed camera: what a camera stream looks like.
+# Everything below is additional; generate_scene and its draw order are unchanged.
 #
 # The world frame is the road's (REP-103 axes): x along the road, in the camera's horizontal
 # viewing direction, y left, z up, the road the plane z = 0. The camera stands at (0, 0,

@@ -1,5 +1,5 @@
 """Object tracks over a camera stream: association, a constant-velocity prediction, the
-consistency check against it, and the shape fused over the track (issue 16). Pure numpy and
+consistency check against it, and the shape fused over the track. Pure numpy and
 scipy, no ROS: the node keeps one :class:`Trackers` (a :class:`Tracker` per category) in its
 own process; the solves run elsewhere and come back in frame order.
 
