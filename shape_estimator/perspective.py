@@ -85,7 +85,8 @@ class ImageModel:
 
 def metric_shape(basis: np.ndarray, coefficients) -> np.ndarray:
     """S(c) = sum_k c_k B_k, (N, 3)."""
-    return np.tensordot(np.asarray(coefficients, dtype=float), basis, axes=1)
+    basis = np.asarray(basis)
+    return (np.asarray(coefficients, dtype=float) @ basis.reshape(basis.shape[0], -1)).reshape(basis.shape[1:])
 
 
 def perspective_residuals(rotation, position, shape, keypoints, image: ImageModel) -> np.ndarray:
@@ -94,11 +95,13 @@ def perspective_residuals(rotation, position, shape, keypoints, image: ImageMode
     camera = shape @ np.asarray(rotation).T + np.asarray(position)
     depth = image.depths(camera, position)
     intrinsics = image.intrinsics
-    with np.errstate(divide='ignore', invalid='ignore'):
-        u = intrinsics.fx * camera[:, 0] / depth + intrinsics.cx
-        v = intrinsics.fy * camera[:, 1] / depth + intrinsics.cy
-    residuals = np.column_stack([u, v]) - keypoints
-    residuals[depth <= MIN_DEPTH_FRACTION * max(float(np.mean(np.abs(depth))), 1e-12)] = np.inf
+    mean_depth = float(np.abs(depth).sum()) / max(len(depth), 1)     # (np.mean costs 4 times more)
+    behind = depth <= MIN_DEPTH_FRACTION * max(mean_depth, 1e-12)
+    inverse_depth = 1.0 / np.where(behind, 1.0, depth)    # (no division by a depth <= 0)
+    residuals = np.empty((len(camera), 2))
+    residuals[:, 0] = intrinsics.fx * camera[:, 0] * inverse_depth + intrinsics.cx - keypoints[:, 0]
+    residuals[:, 1] = intrinsics.fy * camera[:, 1] * inverse_depth + intrinsics.cy - keypoints[:, 1]
+    residuals[behind] = np.inf
     return residuals
 
 
@@ -139,8 +142,7 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
     prior_weight = float(prior_weight) if fit_shape else 0.0
 
     def evaluate(R, p, c):
-        S = np.tensordot(c, B, axes=1)
-        r = perspective_residuals(R, p, S, z, image) * sqrt_w[:, None]
+        r = perspective_residuals(R, p, metric_shape(B, c), z, image) * sqrt_w[:, None]
         value = float(np.sum(r * r)) + prior_weight * float(np.sum((c - mean) ** 2))
         return r, (value if np.isfinite(value) else np.inf)
 
@@ -166,11 +168,13 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
         else:
             reduction = None
             gram_r, gradient_r = gram, gradient
-        scaling = np.diag(gram_r) + 1e-12
+        scaling = gram_r.diagonal() + 1e-12
         accepted = False
         for _ in range(10):
+            damped = gram_r.copy()
+            damped.flat[::len(damped) + 1] += damping * scaling
             try:
-                step_r = np.linalg.solve(gram_r + damping * np.diag(scaling), -gradient_r)
+                step_r = np.linalg.solve(damped, -gradient_r)
             except np.linalg.LinAlgError:
                 damping *= 10.0
                 continue

@@ -1,6 +1,8 @@
 """Small rotation helpers shared by the solvers."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -20,12 +22,15 @@ def rotation_from_two_rows(rows) -> np.ndarray:
 
 def exp_so3(omega) -> np.ndarray:
     """Rodrigues' formula: the rotation exp([omega]_x)."""
-    omega = np.asarray(omega, dtype=float)
-    theta = float(np.linalg.norm(omega))
-    k = np.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]])
-    if theta < 1e-12:
-        return np.eye(3) + k
-    return np.eye(3) + np.sin(theta) / theta * k + (1 - np.cos(theta)) / theta ** 2 * k @ k
+    x, y, z = (float(value) for value in np.asarray(omega, dtype=float).reshape(3))
+    theta_sq = x * x + y * y + z * z
+    theta = math.sqrt(theta_sq)
+    # I + a [w]_x + b [w]_x^2 with [w]_x^2 = w w^T - theta^2 I, written out (this is called in
+    # every step of the solvers' inner loops); below 1e-12 rad, I + [w]_x.
+    a, b = (1.0, 0.0) if theta < 1e-12 else (math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta_sq)
+    return np.array([[1.0 + b * (x * x - theta_sq), b * x * y - a * z, b * x * z + a * y],
+                     [b * x * y + a * z, 1.0 + b * (y * y - theta_sq), b * y * z - a * x],
+                     [b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - theta_sq)]])
 
 
 def rotation_angle_deg(rotation_a, rotation_b) -> float:
