@@ -147,18 +147,20 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
         return r, (value if np.isfinite(value) else np.inf)
 
     r, value = evaluate(R, p, c)
+    row_weights = np.repeat(sqrt_w, 2)[:, None]                 # the Jacobian's rows: (u, v) per point
+    shape_diagonal = np.arange(6, 6 + K)
     damping = 1e-3
     for _ in range(iterations):
-        jac = image_jacobian(R, p, c, B, image, fit_shape) * np.repeat(sqrt_w, 2)[:, None]
+        jac = image_jacobian(R, p, c, B, image, fit_shape) * row_weights
         residual = r.ravel()
         gram = jac.T @ jac
         gradient = jac.T @ residual
         if fit_shape:
-            gram[6:, 6:] += prior_weight * np.eye(K)
+            gram[shape_diagonal, shape_diagonal] += prior_weight
             gradient[6:] += prior_weight * (c - mean)
             coefficient_gradient = gradient[6:]
             positive = c > 0
-            free = positive | (coefficient_gradient < np.mean(coefficient_gradient[positive]))
+            free = positive | (coefficient_gradient < coefficient_gradient[positive].sum() / np.count_nonzero(positive))
             directions = _simplex_directions(int(np.count_nonzero(free)))
             reduction = np.zeros((6 + K, 6 + directions.shape[1]))
             reduction[:6, :6] = np.eye(6)
