@@ -70,7 +70,7 @@ STOP_JOIN_S = 0.5          # shutdown waits this long for the worker thread, nev
 WORKER_THREAD = 'shape_estimator_worker'
 BACKGROUND_NICENESS = 10   # the background certificate process runs on the cores the solves leave
 TRACK_CERTIFIED_KEPT = 1024  # tracks whose newest certified stamp is remembered
-FRAMES_IN_FLIGHT_PER_PROCESS = 2   # frames handed to the solver processes at once, per process
+FRAMES_IN_FLIGHT_PER_PROCESS = 3   # frames handed to the solver processes at once, per process
 FUSION_OVERDUE_PERIODS = 3  # while frames are solved, a track fuses only this many fusion periods behind
 # Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
 # delivers the answer of the shutdown transition (and its transition event).
