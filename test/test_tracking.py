@@ -406,7 +406,10 @@ def short_of_half(measured: str):
         'traded against the poses: the fused shape is the posterior mean of the frames\' joint estimate '
         '(test_the_fused_shape_is_the_joint_estimate_of_the_frames), and the frames\' data cost at the true shape '
         'is within the noise (4-8 px^2 for 11 unknowns) of its minimum; with the true poses the same frames '
-        'give 0.002-0.015 m: the target is not reached on this stream'))
+        'give 0.002-0.015 m: the target is not reached on this stream. The information bound '
+        '(bench/bench_fusion_bound.py, docs/benchmarks.md) puts the ideal estimator at 0.52-0.54 of the single '
+        'frames after 1 s (median over 30 cars) and the tracker within 5 % of it: after 1 s the data do not hold '
+        'half the single-frame error'))
 
 
 # (trajectory, seed, age): the targets met, or marked with what was measured (single frames:
