@@ -570,7 +570,7 @@ def status_table() -> str:
                            lambda v: f'{v:.2f}') + ' / '
                      + _span([row['shape']['fused_5s_over_own_single_per_car'] for _, _, row in runs],
                              lambda v: f'{v:.2f}'),
-                     'target: 0.5', '`bench_streams.py --node`'])
+                     'target: 0.5' + _fusion_bound_note(), '`bench_streams.py --node`'])
     bilinear = _results('bilinear.json')
     if bilinear:
         target = bilinear['results']['target']
@@ -581,6 +581,18 @@ def status_table() -> str:
                      f"target {target['target_s']:g} s", '`bench_bilinear.py`'])
     lines = _table(['what', 'measured', 'against', 'benchmark'], rows)
     return '\n'.join(lines) + '\n'
+
+
+def _fusion_bound_note() -> str:
+    """'; any estimator: ...' from the information bound on the same ratio (fusion_bound.json),
+    the Gaussian and the simplex-known ideal estimators, after 1 s / 5 s."""
+    bound = _results('fusion_bound.json')
+    if not bound:
+        return ''
+    overall = bound['summary']['all']
+    spans = [_span([overall[age][f'ideal_free_{kind}'] for kind in ('unconstrained', 'truncated')],
+                   lambda v: f'{v:.2f}') for age in ('1', '5')]
+    return f'; any estimator (information bound, `bench_fusion_bound.py`): {spans[0]} / {spans[1]}'
 
 
 RENDERERS = {

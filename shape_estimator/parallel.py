@@ -34,6 +34,7 @@ import collections
 import concurrent.futures
 import ctypes
 import dataclasses
+import gc
 import itertools
 import multiprocessing
 import multiprocessing.connection
@@ -180,6 +181,9 @@ def _worker_main(connection, parent_pid: int, threads: int, niceness: int = 0) -
         os.nice(niceness)      # a background pool yields the cores to the estimates
     from .pipeline import EstimationPipeline
     limit_blas_threads(threads, environment=False)
+    # The imports (and below, the first pipeline) out of the full collections' reach, which
+    # otherwise pause a solve for tens of milliseconds now and then (as in the node).
+    gc.freeze()
     pipelines = collections.OrderedDict()                  # generation -> EstimationPipeline
     models_by_key = collections.OrderedDict()              # the caller's models, by its key
     connection.send(('ready', os.getpid(), blas_threads()))
@@ -200,6 +204,8 @@ def _worker_main(connection, parent_pid: int, threads: int, niceness: int = 0) -
                     pipelines[generation] = EstimationPipeline(models, config, previous)
                     while len(pipelines) > PIPELINES_KEPT:
                         pipelines.popitem(last=False)
+                if len(pipelines) == 1:
+                    gc.freeze()       # the first pipeline usually lives as long as the process
                 reply = ('built', generation, limit_blas_threads(threads, environment=False))
             elif kind == 'solve':
                 _, generation, frame, delay_s = message
