@@ -147,7 +147,7 @@ PARAMETERS = {
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
                                       'determines the unknowns, max(3, ceil((K + 5) / 2)).', 0, 10000, 0),
     'coefficient_output': _plain(f'Published coefficients: {" or ".join(COEFFICIENT_OUTPUTS)}.', 'normalized'),
-    'queue_depth': _integer('Frames waiting for the solver; when full the oldest is dropped.', 1, 1000, 1),
+    'queue_depth': _integer('Frames waiting for the solver; when full the oldest is dropped.', 1, 1000, 2),
     'solver_processes': _integer('Worker processes that solve frames in parallel (results are published in '
                                  'the order the frames came); 0 = solve in the node process. The solvers hold '
                                  'the GIL, so threads would not help: one process per core.', 0, 64, 2, True),
