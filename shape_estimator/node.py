@@ -632,7 +632,7 @@ class EstimatorCore:
             if track is None:
                 results.append(detection)
                 continue
-            # The last fused shape: the fusion itself runs while the worker waits (_fuse_idle).
+            # The last fused shape: the fusion runs while the worker is idle (Trackers.fuse_next).
             update = self._trackers.update(track, pending.stamp_ns, detection.camera if detection.ok else None,
                                            fuse=False)
             changes = {'track_id': str(update.track_id)}
