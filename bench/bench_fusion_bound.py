@@ -75,7 +75,6 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as the Makefile's RUN_ENV
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
@@ -87,6 +86,7 @@ from scipy.special import ndtr, ndtri  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
+from bench.bench_node_rate import source_state  # noqa: E402
 from bench.common import RESULTS_DIR, format_table, machine_info, write_json  # noqa: E402
 from shape_estimator.camera import Intrinsics  # noqa: E402
 from shape_estimator.perspective import ImageModel, image_jacobian  # noqa: E402
@@ -415,18 +415,6 @@ def solved_window(stream, car, window, pipeline, models, category) -> list:
 
 
 # ---------------------------------------------------------------------------- report
-def source_state() -> dict:
-    def git(*args):
-        try:
-            return subprocess.run(['git', *args], cwd=REPO_ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout.rstrip('\n')
-        except (OSError, subprocess.SubprocessError):
-            return None
-    status = git('status', '--porcelain', '--', 'shape_estimator', 'config', 'bench/bench_fusion_bound.py')
-    return {'commit': git('rev-parse', 'HEAD'),
-            'uncommitted': [line[3:] for line in status.splitlines() if line.strip()] if status else []}
-
-
 def columns(frames: list) -> dict:
     """The per-frame records as one list per field (floats to 5 significant digits)."""
     def compact(value):
