@@ -25,6 +25,8 @@ def exp_so3(omega) -> np.ndarray:
     x, y, z = (float(value) for value in np.asarray(omega, dtype=float).reshape(3))
     theta_sq = x * x + y * y + z * z
     theta = math.sqrt(theta_sq)
+    if not math.isfinite(theta):                 # as numpy would: no rotation, NaN throughout
+        return np.full((3, 3), np.nan)
     # I + a [w]_x + b [w]_x^2 with [w]_x^2 = w w^T - theta^2 I, written out (this is called in
     # every step of the solvers' inner loops); below 1e-12 rad, I + [w]_x.
     a, b = (1.0, 0.0) if theta < 1e-12 else (math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta_sq)
