@@ -70,7 +70,7 @@ inconsistent with the track are not fused. The fusion is re-run at most every
 updates carry the last fused shape): a shape that never changes needs no re-estimate 30 times
 a second, and each costs milliseconds. The node keeps it off its publishing path altogether:
 its updates carry the last fused shape (``update(fuse=False)``) and it fuses the tracks that
-are due while it waits for the solvers (:meth:`Trackers.fuse_next`). It is minimized by Gauss-Newton with the poses
+are due while it is idle (:meth:`Trackers.fuse_next`). It is minimized by Gauss-Newton with the poses
 eliminated: each frame enters with the Schur-complement model of its data term in c at its
 pose, D_f(c_f + d) ~ D_f(c_f) + 2 g_f^T d + d^T H_f d (CameraEstimate.shape_gradient,
 shape_information at the frame's own estimate at first), the sum of the models plus the
@@ -800,28 +800,33 @@ class Track:
         """The shape of the last fusion as it is, without re-estimating it (None before one)."""
         return None if self._fused is None else self._fused.copy()
 
+    def fuse(self) -> bool:
+        """Re-estimate the fused shape if it is due (:attr:`fusion_due`; about 10-20 ms of CPU
+        for a full window); True when it was."""
+        if not self.fusion_due:
+            return False
+        config = self._tracker.config
+        result = joint_fusion(self.terms, self._tracker.basis, self._tracker.image, config.fusion_half_life_s,
+                              start=self._fused_mode, shape_prior=config.shape_prior,
+                              estimator=config.fused_estimate, budget=RELINEARIZE_BUDGET,
+                              chains=self._fused_chains)
+        if result is not None:
+            self._fused, self._fused_mode, self._fused_chains = result.coefficients, result.mode, result.chains
+            self.terms = deque(result.terms, maxlen=self.terms.maxlen)
+            self.fusion = result
+            self._fused_at_s = self.terms[-1].stamp_s if self.terms else None
+        self._fused_valid = True
+        return True
+
     @property
     def fused_coefficients(self) -> np.ndarray | None:
-        """The shape fused over the track's frames (None before one was fused). Re-estimated at
-        most every ``fusion_period_s`` of the frames' stamps (about 10-20 ms of CPU each for a
-        full window); in between, the last fused shape. A caller with a deadline (the node)
-        takes updates without it (``Tracker.update(fuse=False)``) and fuses when idle
+        """The shape fused over the track's frames (None before one was fused), re-estimated
+        first when due (:meth:`fuse`: at most every ``fusion_period_s`` of the frames' stamps);
+        in between, the last fused shape. A caller with a deadline (the node) takes updates
+        without it (``Tracker.update(fuse=False)``) and fuses when idle
         (:meth:`Trackers.fuse_next`)."""
-        if not self._fused_valid:
-            if not self.fusion_due:
-                return self.last_fused
-            config = self._tracker.config
-            result = joint_fusion(self.terms, self._tracker.basis, self._tracker.image, config.fusion_half_life_s,
-                                  start=self._fused_mode, shape_prior=config.shape_prior,
-                                  estimator=config.fused_estimate, budget=RELINEARIZE_BUDGET,
-                                  chains=self._fused_chains)
-            if result is not None:
-                self._fused, self._fused_mode, self._fused_chains = result.coefficients, result.mode, result.chains
-                self.terms = deque(result.terms, maxlen=self.terms.maxlen)
-                self.fusion = result
-                self._fused_at_s = self.terms[-1].stamp_s if self.terms else None
-            self._fused_valid = True
-        return None if self._fused is None else self._fused.copy()
+        self.fuse()
+        return self.last_fused
 
     @property
     def shape_coefficients(self) -> np.ndarray | None:
@@ -1181,10 +1186,7 @@ class Trackers:
         False when none is due. The node calls it while it is idle, so that fusing costs no
         estimate its latency."""
         due = self.fusion_due(min_lag_s)
-        if not due:
-            return False
-        due[0].fused_coefficients               # the property fuses when due
-        return True
+        return bool(due) and due[0].fuse()
 
     @property
     def tracks(self) -> list:
