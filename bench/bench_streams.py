@@ -233,6 +233,12 @@ def percentile(values, q):
     return float(np.percentile(values, q)) if values else float('nan')
 
 
+def percentiles(values, points: dict) -> dict:
+    """{name: percentile(values, q)} for the {name: q} of ``points``."""
+    values = list(values)
+    return {name: percentile(values, q) for name, q in points.items()}
+
+
 def fused_at(records, age_s: float, period_s: float) -> list:
     """Per car seen at least ``age_s``: (the fused shape error of its first detection at that
     age, the median single-frame shape error of its detections up to then)."""
@@ -313,13 +319,8 @@ def summarize(streams: list) -> dict:
     return {
         'frames': len(frames), 'detections': len(records), 'solved': len(solved),
         'errors': len(records) - len(solved), 'error_messages': messages,
-        'solve_ms': {'median': percentile([r['solve_ms'] for r in records], 50),
-                     'p90': percentile([r['solve_ms'] for r in records], 90),
-                     'p99': percentile([r['solve_ms'] for r in records], 99),
-                     'max': percentile([r['solve_ms'] for r in records], 100)},
-        'frame_ms': {'median': percentile([f['process_ms'] for f in frames], 50),
-                     'p99': percentile([f['process_ms'] for f in frames], 99),
-                     'max': percentile([f['process_ms'] for f in frames], 100)},
+        'solve_ms': percentiles((r['solve_ms'] for r in records), {'median': 50, 'p90': 90, 'p99': 99, 'max': 100}),
+        'frame_ms': percentiles((f['process_ms'] for f in frames), {'median': 50, 'p99': 99, 'max': 100}),
         'other_ms': {'median': percentile([f['other_ms'] for f in frames if f['detections']], 50),
                      'p99': percentile([f['other_ms'] for f in frames if f['detections']], 99)},
         'period_ms': period_ms,
@@ -418,14 +419,11 @@ def run_setting_node(setting, rates, streams: int, duration_s: float, seed: int,
             'frames_sent': len(frames), 'frames_answered': sum(f['answered'] for f in frames),
             'answered_fraction': float(np.mean([f['answered'] for f in frames])) if frames else float('nan'),
             'frames_sent_late': sum(r['sent_late'] for r in runs),
-            'latency_ms': {'p50': percentile([f['latency_ms'] for f in frames], 50),
-                           'p90': percentile([f['latency_ms'] for f in frames], 90),
-                           'p99': percentile([f['latency_ms'] for f in frames], 99),
-                           'max': percentile([f['latency_ms'] for f in frames], 100)},
+            'latency_ms': percentiles((f['latency_ms'] for f in frames),
+                                      {'p50': 50, 'p90': 90, 'p99': 99, 'max': 100}),
             'certificates_received': sum(r['certificates_received'] for r in runs),
-            'certificate_solve_ms': {'p50': percentile([t for r in runs for t in r['certificate_ms']], 50),
-                                     'p90': percentile([t for r in runs for t in r['certificate_ms']], 90),
-                                     'max': percentile([t for r in runs for t in r['certificate_ms']], 100)},
+            'certificate_solve_ms': percentiles((t for r in runs for t in r['certificate_ms']),
+                                                {'p50': 50, 'p90': 90, 'max': 100}),
             'health_delta': counted, 'health_final': after,
             'exit_code': session.exit_code, 'tracebacks': session.tracebacks, 'log_tail': session.log_tail}
         summary['streams'] = [{'trajectory': r['trajectory'], 'seed': r['seed'], 'cars': r['cars'],
