@@ -895,14 +895,24 @@ class EstimatorCore:
         """Publish ``message`` (or what calling it builds, when the topic has a subscriber),
         unless the node is stopping."""
         if callable(message):
-            with self._publish_lock:          # a stopped node's publishers may be destroyed
-                if self._stop.is_set() or not self.node.context.ok() or publisher.get_subscription_count() == 0:
-                    return
+            if not self._unless_stopping(publisher.get_subscription_count):
+                return                        # stopping, or nobody listens
             message = message()
+        self._unless_stopping(lambda: publisher.publish(message))
+
+    def _unless_stopping(self, action):
+        """action() under the publish lock, unless the node is stopping (None then): a stopped
+        node's publishers may be destroyed, and a context shut down (SIGINT) between the check
+        and the call makes rcl refuse it."""
         with self._publish_lock:
             if self._stop.is_set() or not self.node.context.ok():
-                return
-            publisher.publish(message)
+                return None
+            try:
+                return action()
+            except Exception:                 # noqa: B902 - RCLError, InvalidHandle
+                if self._stop.is_set() or not self.node.context.ok():
+                    return None
+                raise
 
     # ------------------------------------------------------------------ health
     def _publish_health(self):
