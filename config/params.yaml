@@ -44,7 +44,7 @@
                                         # with this search budget, published on ~/certified. Read-only.
 
     # Online behaviour.
-    queue_depth: 2              # frames waiting for the solver; the oldest is dropped when full (2: two frames delivered back to back are both kept)
+    queue_depth: 2              # frames waiting for the solver beyond its free slots (3 per solver process); the oldest is dropped when full
     solver_processes: 2         # worker processes solving frames in parallel (one per core); 0: in the node
     blas_threads: 1             # BLAS threads of the node and of each solver process (0: one per core). Read-only.
     max_detections: 32          # messages with more detections are rejected

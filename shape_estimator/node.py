@@ -147,7 +147,8 @@ PARAMETERS = {
     'min_visible_keypoints': _integer('Fewest weighted keypoints to attempt a solve; 0 = the least that '
                                       'determines the unknowns, max(3, ceil((K + 5) / 2)).', 0, 10000, 0),
     'coefficient_output': _plain(f'Published coefficients: {" or ".join(COEFFICIENT_OUTPUTS)}.', 'normalized'),
-    'queue_depth': _integer('Frames waiting for the solver; when full the oldest is dropped.', 1, 1000, 2),
+    'queue_depth': _integer('Frames waiting for the solver beyond its free slots (3 per solver process); when '
+                            'full the oldest is dropped.', 1, 1000, 2),
     'solver_processes': _integer('Worker processes that solve frames in parallel (results are published in '
                                  'the order the frames came); 0 = solve in the node process. The solvers hold '
                                  'the GIL, so threads would not help: one process per core.', 0, 64, 2, True),
@@ -318,7 +319,9 @@ class EstimatorCore:
             self._pipeline = EstimationPipeline(self._active.models, self._active.config)
             self._builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='shape_estimator_build')
         self._blas_node = limit_blas_threads(values['blas_threads'])   # and what the build loaded
-        self._frames = collections.deque(maxlen=values['queue_depth'])
+        self._frames = collections.deque()                        # waiting frames, oldest first (_queue_room)
+        # Frames the worker keeps in the solvers at once (FRAMES_IN_FLIGHT_PER_PROCESS per process).
+        self._solve_slots = FRAMES_IN_FLIGHT_PER_PROCESS * values['solver_processes'] or 1
         self._trackers = None                                     # Trackers of the active models (tracking on)
         self._trackers_made_for = None                            # (models, TrackerConfig) they were made for
         self._name_prefix = self.node.get_fully_qualified_name()
@@ -475,12 +478,10 @@ class EstimatorCore:
             self._logger.warning(f'parameter change refused: {error}')
             return SetParametersResult(successful=False, reason=str(error))
         with self._lock:
-            if values['queue_depth'] != self._frames.maxlen:
-                frames = list(self._frames)
-                dropped = max(0, len(frames) - values['queue_depth'])
-                self._frames = collections.deque(frames[dropped:], maxlen=values['queue_depth'])
-                with self._health.lock:
-                    self._health.dropped += dropped
+            with self._health.lock:
+                while len(self._frames) > self._queue_room(values['queue_depth'], self._health.in_flight):
+                    self._frames.popleft()
+                    self._health.dropped += 1
             self._values = values
         try:
             self._request(spec)
@@ -555,8 +556,9 @@ class EstimatorCore:
                 self._health.received += 1
                 if waiting:
                     self._health.in_flight += 1      # answered below, counted as failed there
-                elif len(self._frames) == self._frames.maxlen:
+                elif len(self._frames) >= self._queue_room(values['queue_depth'], self._health.in_flight):
                     self._health.dropped += 1
+                    self._frames.popleft()
             if not waiting:
                 self._frames.append(pending)
                 self._lock.notify()
@@ -566,6 +568,15 @@ class EstimatorCore:
                       'CameraInfo received; the solvers are being rebuilt for its intrinsics')
             self._logger.warning(f'frame not estimated: {reason}', throttle_duration_sec=values['log_throttle_s'])
             self._fail_frame(pending, reason, self._active, values)
+
+    def _queue_room(self, queue_depth: int, in_flight: int) -> int:
+        """How many frames may wait: ``queue_depth`` plus the solver slots now free. A burst
+        of frames (a sender that stalled and caught up, several messages in one DDS delivery)
+        that arrives while the worker thread is busy publishing or fusing waits for the free
+        slots instead of being dropped; the frames held, waiting and in the solvers, stay
+        within queue_depth plus the slots, so the latency bound is the same. ``in_flight``:
+        the frames taken and not yet answered (Health.in_flight)."""
+        return queue_depth + max(0, self._solve_slots - in_flight)
 
     def _reject(self, reason: str, stamp_ns: int, frame_id: str):
         self._logger.warning(f'rejected {self._input_type} message: {reason}',

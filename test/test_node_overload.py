@@ -100,3 +100,57 @@ def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
     assert all(float(v['dropped_rate_hz']) > 0.5 * RATE_HZ for v in busy)
     assert all(float(v['latency_p99_ms']) < 1e3 * (2 * SOLVE_DELAY_S + 1.0) for v in busy)
     assert any(s.level == DiagnosticStatus.WARN and 'dropped' in s.message for s in health)
+
+
+def test_a_burst_waits_for_the_free_solver_slots_instead_of_being_dropped(tmp_path):
+    """A burst of queue_depth + 3 x solver_processes frames, published back to back (a sender
+    that stalled and caught up), is answered in full with queue_depth 1: the frames wait for
+    the solver slots that are free. A longer burst while every slot is busy drops the oldest."""
+    from shape_estimator.node import FRAMES_IN_FLIGHT_PER_PROCESS
+    rng = np.random.default_rng(1)
+    base = rng.uniform(-1.0, 1.0, size=(12, 3))
+    model = BasisModel(name='toy', units='m', keypoint_names=tuple(f'k{i}' for i in range(12)),
+                       shapes=base[None] + 0.3 * rng.normal(size=(3, 12, 3)))
+    save_model(model, tmp_path / 'toy.yaml')
+    node_name = 'burst_estimator'
+    node = NodeProcess(dict(input_type='polygon_stamped', input_qos='reliable', categories=['toy'],
+                            model_files=[str(tmp_path / 'toy.yaml')], default_category='toy', noise_bound=3.0,
+                            solver_processes=2, queue_depth=1, tracking=False, debug_solve_delay_s=0.3),
+                       remaps=[('__node', node_name), ('keypoints', f'/{node_name}/keypoints')]).start()
+    peer = TestPeer('burst_peer')
+    room = 1 + FRAMES_IN_FLIGHT_PER_PROCESS * 2
+    try:
+        certificates = peer.subscribe(DiagnosticArray, f'/{node_name}/certificates')
+        publisher = peer.publisher(PolygonStamped, f'/{node_name}/keypoints', 100)
+        peer.wait_for_subscribers(publisher, timeout_s=60.0)
+        peer.wait_for_publishers(f'/{node_name}/certificates', timeout_s=60.0)
+        time.sleep(0.5)
+        scene = generate_scene(model, SceneConfig(camera='weak'), 1)
+        message = polygon_stamped_from_frame(Frame(0, 'cam', [Detection.create('toy', scene.keypoints,
+                                                                                scene.weights, 0)]))
+
+        def burst(first, count):
+            for i in range(first, first + count):
+                message.header.stamp.sec, message.header.stamp.nanosec = 1, i
+                publisher.publish(message)
+
+        burst(0, room)
+        assert certificates.wait_for(room, timeout_s=30.0), [m.header.stamp.nanosec for m in certificates.messages]
+        time.sleep(0.5)
+        first_burst = sorted(m.header.stamp.nanosec for m in certificates.messages)
+        burst(1000, room + 4)                       # 4 more than the node holds: the 4 oldest are dropped
+        time.sleep(4 * 0.3 + 2.0)
+        assert node.running(), node.log()
+    finally:
+        peer.close()
+        code = node.stop()
+        log = node.log()
+        node.close()
+    assert code == 0 and 'Traceback' not in log, log
+    assert first_burst == list(range(room))
+    second = sorted(m.header.stamp.nanosec for m in certificates.messages if m.header.stamp.nanosec >= 1000)
+    # The worker may take the first frames of the second burst before the rest arrive, so at
+    # least room and at most all of them are kept; a drop takes the oldest waiting frame, so
+    # the newest is always answered.
+    assert room <= len(second) < room + 4, second
+    assert second[-1] == 1000 + room + 3, second
