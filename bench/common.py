@@ -6,6 +6,8 @@ so that ``bench.common`` and ``shape_estimator`` are importable.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import os
 import platform
@@ -52,6 +54,20 @@ def sec71_problem(num_shapes: int, rng: np.random.Generator, num_keypoints: int 
     keypoints = (shape @ (projection @ rotation).T + np.asarray(translation, float)
                  + noise_sigma * rng.normal(size=(num_keypoints, 2)))
     return SyntheticProblem(keypoints, basis, coefficients, rotation, np.asarray(translation, float))
+
+
+@contextlib.contextmanager
+def frozen_heap():
+    """While a bench paces messages to a node: the heap so far is left out of the garbage
+    collector's full collections. A bench's heap holds every stream and answer so far, and its
+    full collections paused the sending loop 50-130 ms; the frames due meanwhile went out in a
+    burst, a stall of the bench that the node's figures would show."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def timed(function, *args, **kwargs):
