@@ -227,7 +227,13 @@ class ShapeSharp:
         shape_estimator.perspective.CameraShapeSharp."""
         noise_sq = self.noise_bound ** 2
         weights, state, iterations, cost = self._gnc_pass(problem, noise_sq, np.ones_like(problem.weights), None)
-        if self.retry_on_collapse and self._collapsed(problem, weights):
+        # A retry can only escape a collapse that the visible keypoints can: when even all of
+        # them kept would be one (a car entering the image with 9 of its keypoints in view: 18
+        # equations for K + 5 = 17 unknowns), no weights can, and the three passes of the retry
+        # were two thirds of such a frame's solve (80 ms) for no other estimate (20 such car
+        # frames of the stream benchmark: the same rotations without it).
+        if (self.retry_on_collapse and self._collapsed(problem, weights)
+                and not self._collapsed(problem, np.ones_like(problem.weights))):
             # Deterministic retry: graduate the noise bound too (continuation from a loose bound,
             # binarizing the weights between stages), and keep whichever result has the lower
             # TLS cost eq. (27).

@@ -400,6 +400,33 @@ def test_command_line_with_shape_sharp_reports_inliers(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- missing keypoints, bad input
+def test_the_collapse_retry_runs_only_when_the_visible_keypoints_could_escape_the_collapse(monkeypatch):
+    """K = 12: 12 or fewer visible keypoints are a collapse even all kept (2 n < K + 5 + 8),
+    so after a collapsed first pass graduated() retries only with 13 or more (one pass per
+    COLLAPSE_RETRY_BOUND_FACTORS factor)."""
+    from shape_estimator import gnc
+    rng = np.random.default_rng(12)
+    basis = rng.normal(size=(12, 20, 3))
+    solver = ShapeSharp(basis, noise_bound=NOISE_BOUND)
+    passes = []
+    original = solver._gnc_pass
+
+    def first_pass_collapses(problem, noise_sq, weights, state):
+        kept, state, iterations, cost = original(problem, noise_sq, weights, state)
+        if not passes:
+            kept = np.where(np.arange(kept.size) < 3, 1.0, 0.0)      # 3 keypoints kept: a collapse
+        passes.append(1)
+        return kept, state, iterations, cost
+    monkeypatch.setattr(solver, '_gnc_pass', first_pass_collapses)
+    keypoints = sec71_problem(12, rng, basis=basis).keypoints
+    for visible, expected in ((9, 1), (12, 1), (13, 1 + len(gnc.COLLAPSE_RETRY_BOUND_FACTORS)),
+                              (20, 1 + len(gnc.COLLAPSE_RETRY_BOUND_FACTORS))):
+        weights = np.where(np.arange(20) < visible, 1.0, 0.0)
+        passes.clear()
+        solver.graduated(ShapeProblem.create(keypoints, basis, weights))
+        assert len(passes) == expected, (visible, len(passes))
+
+
 def test_missing_keypoints_stay_excluded_and_are_never_inliers():
     rng = np.random.default_rng(21)
     problem, keypoints, true_inliers = outlier_problem(5, 0.3, rng)
