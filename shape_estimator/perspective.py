@@ -432,6 +432,13 @@ DUAL_STATE_KEYS = 64
 PRIOR_ROUNDS = 2
 # Hypotheses whose rotations differ by more than this are different answers (degrees).
 DISTINCT_ROTATION_DEG = 30.0
+# A hypothesis whose pose fit lands on the inliers of one explored before, within this
+# rotation (degrees) and this fraction of its depth, is that one again: its twins and its shape
+# fit are not repeated. On tracked car frames at 40 % outliers (7 of 12 keypoints inliers: the
+# consensus runs after the track's hint) the P3P and affine starts mostly converged to the
+# hint's pose, and their fits were half of the frame's solve.
+SAME_POSE_DEG = 0.5
+SAME_POSE_DEPTH_FRACTION = 0.005
 
 
 @dataclass(frozen=True)
@@ -538,6 +545,15 @@ class DualStates:
 
     def clear(self) -> None:
         self._states.clear()
+
+
+def _same_pose(fit: RobustFit, other: RobustFit) -> bool:
+    """Two pose fits that converged to one answer: the same inliers, rotations within
+    SAME_POSE_DEG, positions within SAME_POSE_DEPTH_FRACTION of the depth."""
+    a, b = fit.fit, other.fit
+    return (np.array_equal(fit.inliers, other.inliers)
+            and np.linalg.norm(a.position - b.position) <= SAME_POSE_DEPTH_FRACTION * abs(a.position[2])
+            and rotation_angle_deg(a.rotation, b.rotation) <= SAME_POSE_DEG)
 
 
 class CameraShapeSharp:
@@ -726,10 +742,14 @@ class CameraShapeSharp:
         keypoints, visible = problem.keypoints, problem.weights > 0
         camera = self.image
         candidates = []
+        explored = []                         # the pose fits explored so far
 
         def explore(hypothesis: Hypothesis):
             posed = self._robust_fit(hypothesis.source, hypothesis.rotation, hypothesis.position,
                                      hypothesis.coefficients, keypoints, visible, camera, fit_shape=False)
+            if any(_same_pose(posed, earlier) for earlier in explored):
+                return
+            explored.append(posed)
             for fit in self._with_twins(posed, keypoints, visible, camera):
                 candidates.append(self._robust_fit(fit.source, fit.fit.rotation, fit.fit.position,
                                                    fit.fit.coefficients, keypoints, visible, camera, fit_shape=True))

@@ -356,6 +356,34 @@ def test_extra_hypotheses_are_explored_and_compared():
     assert rotation_angle_deg(misled.rotation, truth.rotation) < 2.0      # a wrong hint loses on the cost
 
 
+def test_a_start_that_converges_to_an_explored_pose_is_not_fitted_again(monkeypatch):
+    """Starts whose pose fits land on one explored pose are that pose once: the shape fit
+    runs once for all of them, and the estimate is the one a single start gives."""
+    scene = car_view(21, depth=12.0, noise_px=1.0, outlier_rate=0.4)
+    truth = scene.truth
+    solver = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=INTRINSICS, certify_evaluations=0,
+                              sdp_fallback=False, decisive_support=1000, trusted_support=1)   # every consensus runs
+    twins = []
+    original = solver._with_twins
+    monkeypatch.setattr(solver, '_with_twins', lambda fit, *rest: twins.append(fit) or original(fit, *rest))
+    near = [Hypothesis(f'track {i}', exp_so3(np.array([0.01 * i, -0.01 * i, 0.005 * i])) @ truth.rotation,
+                       truth.position * (1.0 + 0.01 * i), solver.mean_coefficients) for i in range(3)]
+    several = solver.solve(scene.keypoints, scene.weights, hypotheses=near)
+    explored = len(twins)
+    twins.clear()
+    one = solver.solve(scene.keypoints, scene.weights, hypotheses=near[:1])
+    assert explored == len(twins)                 # the 2 other starts (0.6 and 1.2 deg off) added none
+    assert rotation_angle_deg(several.rotation, truth.rotation) < 2.0
+    np.testing.assert_allclose(several.rotation, one.rotation, atol=1e-12)
+    np.testing.assert_allclose(several.coefficients, one.coefficients, atol=1e-12)
+    # A start in another basin (the car turned around) is explored on its own.
+    twins.clear()
+    solver.solve(scene.keypoints, scene.weights,
+                 hypotheses=near[:1] + [Hypothesis('turned', exp_so3([0.0, 0.0, np.pi]) @ truth.rotation,
+                                                   truth.position, solver.mean_coefficients)])
+    assert len(twins) == explored + 1
+
+
 def test_keypoints_no_hypothesis_fits_are_an_error_that_says_so():
     rng = np.random.default_rng(5)
     solver = CameraShapeSharp(CAR.shapes, noise_bound=10.0, intrinsics=INTRINSICS, certify_evaluations=0,
