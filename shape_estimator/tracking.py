@@ -45,7 +45,10 @@ Prediction: constant velocity in the object's own frame (constant speed and turn
 on a straight line or an arc) over the accepted poses of the last ``velocity_window_s`` (at
 most ``velocity_poses``): a least-squares line through the logarithms (twists) of the poses
 relative to the newest one, T_newest^-1 T_j, evaluated at the new stamp and composed with
-the newest pose; with one pose, that pose. Without intrinsics (weak perspective, where the
+the newest pose; with one pose, or poses spanning less than ``velocity_min_span_s``, the
+newest pose (a velocity from two poses 33 ms apart, each a few per cent of the distance off,
+is off by metres per second: extrapolated over the frames a node has in its solvers it put
+the car out of its gate). Without intrinsics (weak perspective, where the
 position (t_u / s, t_v / s, 1 / s) is no rigid frame) lines through the positions and the
 rotations' logarithms instead.
 
@@ -122,6 +125,15 @@ from .rotations import exp_so3, rotation_angle_deg
 TENTATIVE, CONFIRMED, DELETED = 'tentative', 'confirmed', 'deleted'
 # Cost of an assignment that the gate forbids (never chosen over a feasible one).
 _INFEASIBLE = 1e12
+# The quantile of the keypoint distances that is a track's association cost: the median when
+# the track predicts its keypoints from a pose (the prediction has no outliers, the detection's
+# are a minority), this lower one before its first estimate, when the track only has its last
+# detection's keypoints: both carry outliers, at independent keypoints, so a keypoint is an
+# inlier of both with probability (1 - rate)^2, 0.36 at 40 % outliers, and the median was an
+# outlier's distance. A new car's frames then started new tracks while its first estimate was
+# being solved (the node keeps several frames in the solvers): identity switches at 40 %.
+POSED_COST_QUANTILE = 0.5
+UNPOSED_COST_QUANTILE = 0.25
 # simplex_qp's relative ridge.
 RIDGE = 1e-10
 # joint_fusion: Gauss-Newton rounds at most per fusion, how far (max |c_f - c|) a frame's model
@@ -152,6 +164,7 @@ class TrackerConfig:
     gate_growth_s: float = 0.5        # the gate grows by itself per this much extrapolation
     velocity_window_s: float = 0.5    # poses that enter the constant-velocity fit
     velocity_poses: int = 8
+    velocity_min_span_s: float = 0.1  # poses spanning less than this: no velocity (the newest pose)
     max_rotation_deg: float = 30.0    # consistency: rotation from the prediction
     max_position_fraction: float = 0.3  # consistency: position from the prediction / predicted distance
     adopt_after: int = 2              # consecutive, mutually consistent inconsistent estimates adopted
@@ -181,6 +194,8 @@ class TrackerConfig:
             raise ProblemError('shape_prior', f'must be >= 0 or None, got {self.shape_prior!r}')
         if not (np.isfinite(self.gate_fraction) and self.gate_fraction >= 0):
             raise ProblemError('gate_fraction', f'must be >= 0, got {self.gate_fraction!r}')
+        if not (np.isfinite(self.velocity_min_span_s) and self.velocity_min_span_s >= 0):
+            raise ProblemError('velocity_min_span_s', f'must be >= 0, got {self.velocity_min_span_s!r}')
         if not (np.isfinite(self.fusion_period_s) and self.fusion_period_s >= 0):
             raise ProblemError('fusion_period_s', f'must be >= 0, got {self.fusion_period_s!r}')
         if self.fused_estimate not in ('mean', 'mode'):
@@ -860,7 +875,7 @@ class Track:
         newest_s, newest_rotation, newest_position = self.poses[-1]
         window = [pose for pose in self.poses if newest_s - pose[0] <= self._tracker.config.velocity_window_s]
         fit = None
-        if len(window) >= 2:
+        if len(window) >= 2 and newest_s - window[0][0] >= self._tracker.config.velocity_min_span_s - 1e-9:
             times = np.array([pose[0] - newest_s for pose in window])
             design = np.column_stack([np.ones(len(times)), times])
             relative = np.einsum('ji,njk->nik', newest_rotation, np.array([pose[1] for pose in window]))
@@ -1029,13 +1044,14 @@ class Tracker:
         elif track.state == CONFIRMED and track.misses >= config.max_misses:
             track.state = DELETED
 
-    def association_cost(self, detection, predicted: np.ndarray) -> float:
-        """Median distance (pixels) between the detection's visible keypoints and the predicted
-        keypoints (inf with fewer than 3 in common)."""
+    def association_cost(self, detection, predicted: np.ndarray, quantile: float = POSED_COST_QUANTILE) -> float:
+        """The ``quantile`` (default the median) of the distances (pixels) between the
+        detection's visible keypoints and the predicted keypoints (inf with fewer than 3 in
+        common)."""
         common = self._visible(detection) & np.all(np.isfinite(predicted), axis=1)
         if np.count_nonzero(common) < 3:
             return np.inf
-        return float(np.median(np.linalg.norm(detection.keypoints[common] - predicted[common], axis=1)))
+        return float(np.quantile(np.linalg.norm(detection.keypoints[common] - predicted[common], axis=1), quantile))
 
     def gate(self, track: Track, predicted: np.ndarray, stamp_ns=None) -> float:
         """max(gate_px, gate_fraction x the predicted image's bounding-box diagonal), times
@@ -1055,8 +1071,9 @@ class Tracker:
         for j, track in enumerate(tracks):
             predicted = track.predicted_keypoints(stamp_ns)
             gate = self.gate(track, predicted, stamp_ns)
+            quantile = POSED_COST_QUANTILE if track.poses else UNPOSED_COST_QUANTILE
             for i, detection in enumerate(detections):
-                value = self.association_cost(detection, predicted)
+                value = self.association_cost(detection, predicted, quantile)
                 if value <= gate:
                     cost[i, j] = value
         rows, columns = linear_sum_assignment(cost)

@@ -138,6 +138,37 @@ def test_appearing_and_disappearing_cars_get_one_track_each():
             assert track_id in alive
 
 
+def test_a_new_car_keeps_its_track_while_its_first_estimates_are_still_being_solved():
+    """The node associates a frame when it hands it to a solver and updates the track when the
+    answer is back: with 6 frames in the solvers, a new car's next frames are matched against
+    its first detection's keypoints alone. At 40 % outliers both carry outliers at independent
+    keypoints, and these frames must still find the car's track."""
+    lag = 6
+    switches = tracks = cars = 0
+    for seed in range(4):
+        config = StreamConfig(trajectory='pass', cars=1, duration_s=6.0, rate_hz=30.0, outlier_rate=0.4)
+        stream = generate_stream(CAR, config, seed=seed)
+        tracker = Tracker('car', CAR, INTRINSICS)
+        rng = np.random.default_rng(seed)
+        pending, assignments = [], []
+        for frame in stream.frames:
+            pairs = tracker.associate(stamp_ns(frame), detections_of(frame))
+            pending.append((frame, pairs))
+            assignments += [(frame.index, item.track_id, track.track_id)
+                            for (_, track), item in zip(pairs, frame.detections) if track is not None]
+            while len(pending) > lag:
+                done, done_pairs = pending.pop(0)
+                for (_, track), item in zip(done_pairs, done.detections):
+                    if track is not None:
+                        tracker.update(track, stamp_ns(done), noisy_estimate(item, rng))
+        result = identity_switches(assignments)
+        switches += result['switches'] + result['merges']
+        tracks += sum(len(ids) for ids in result['tracks_per_object'].values())
+        cars += len(result['tracks_per_object'])
+    assert cars >= 4
+    assert switches == 0 and tracks == cars
+
+
 def test_dropped_frames_and_a_long_gap():
     config = StreamConfig(trajectory='circle', cars=2, duration_s=12.0, rate_hz=10.0, outlier_rate=0.1)
     stream = generate_stream(CAR, config, seed=4)
