@@ -12,7 +12,13 @@ road, pitched 5 deg), 1 px noise, 20 % outliers (uniform in the image), one car 
 trajectories pass, turn, stop_and_go at 10 and 30 Hz, ``--seeds`` streams each, stream j drawn
 from SeedSequence([seed, trajectory index, rate, round(1000 outliers), j]). Per stream the
 first car detected for at least 5 s; its frames up to 5 s (and one period) after its first
-detection.
+detection. ``--cars N`` (N > 1): N car slots (bench_streams' 3cars_10hz for N = 3: trajectory
+'mixed' unless ``--trajectories`` says otherwise), stream j from SeedSequence([..., j, N]), and
+EVERY car of the stream detected for at least 5 s (:func:`car_windows`), each with its own
+frames; the tracker then runs from the stream's first frame, and the JSON says per car how its
+detections were associated (the tracks, identity switches, detections given to a track that
+mostly holds another car) and what the published fused shape came from (the frames of the
+track's last fusion, how many of them the car's own, their lag).
 
 The bound, at the TRUE poses and shape. Frame f's true inliers (visible, not replaced by an
 outlier) give the perspective reprojection Jacobian J_f = [J_pose | J_c]
@@ -62,10 +68,11 @@ solver and the tracker (the bound alone, seconds).
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/bench_fusion_bound.py [--quick]
         [--seeds 5] [--draws 2000] [--truncated-draws 32] [--trajectories pass,turn,stop_and_go,mixed]
-        [--rates 10,30] [--no-solver] [--json PATH]
+        [--rates 10,30] [--cars 1] [--no-solver] [--json PATH]
 
 Writes bench/results/fusion_bound.json (--quick: 2 seeds, 500 draws, 8 truncated draws,
-fusion_bound_quick.json). A full run takes about 3 minutes on one core.
+fusion_bound_quick.json; --cars N > 1: fusion_bound_Ncars.json). A full run takes about 3
+minutes on one core, as does ``--cars 3 --rates 10 --seeds 10`` (31 cars).
 """
 from __future__ import annotations
 
@@ -270,30 +277,41 @@ def spread(count: int, total: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- streams
-def draw(model, trajectory: str, rate_hz: float, index: int, seed: int, duration_s: float = DURATION_S):
+def stream_options(cars: int = 1) -> dict:
+    """The StreamConfig fields besides trajectory, rate, outliers and duration: STREAM_OPTIONS
+    with ``cars`` car slots (bench_streams' STREAM_OPTIONS and, for cars > 1, its 3cars_10hz
+    setting's cars)."""
+    return dict(STREAM_OPTIONS, cars=int(cars))
+
+
+def draw(model, trajectory: str, rate_hz: float, index: int, seed: int, duration_s: float = DURATION_S,
+         cars: int = 1):
     from shape_estimator.synth import StreamConfig, generate_stream
     config = StreamConfig(trajectory=trajectory, rate_hz=rate_hz, outlier_rate=OUTLIER_RATE, duration_s=duration_s,
-                          **STREAM_OPTIONS)
-    sequence = np.random.SeedSequence([seed, TRAJECTORIES.index(trajectory), int(rate_hz),
-                                       int(round(1000 * OUTLIER_RATE)), index])
+                          **stream_options(cars))
+    entropy = [seed, TRAJECTORIES.index(trajectory), int(rate_hz), int(round(1000 * OUTLIER_RATE)), index]
+    sequence = np.random.SeedSequence(entropy + ([int(cars)] if cars > 1 else []))     # one slot: as before
     return generate_stream(model, config, int(sequence.generate_state(1)[0] & 0x7FFFFFFF))
 
 
-def car_window(stream, last_age_s: float):
-    """(car id, [(frame, detection, age)]) of the first car detected for at least
-    ``last_age_s`` plus one period, its detections up to then; None when no car is."""
+def car_windows(stream, last_age_s: float) -> list:
+    """[(car id, [(frame, detection, age)])] of every car detected for at least ``last_age_s``
+    (its last detection that long after its first), in the order of their first detections;
+    each window the car's own detections (by the truth's track id) up to ``last_age_s`` plus
+    one period after its first. Empty when no car is seen that long."""
     period = 1.0 / stream.config.rate_hz
     seen = {}
     for frame in stream.frames:
         for detection in frame.detections:
             seen.setdefault(detection.track_id, []).append((frame, detection))
+    windows = []
     for car in sorted(seen, key=lambda c: seen[c][0][0].index):
         items = seen[car]
         first = items[0][0].time_s
         if items[-1][0].time_s - first >= last_age_s - 1e-9:
-            window = [(f, d, f.time_s - first) for f, d in items if f.time_s - first < last_age_s + period - 1e-9]
-            return car, window
-    return None
+            windows.append((car, [(f, d, f.time_s - first) for f, d in items
+                                  if f.time_s - first < last_age_s + period - 1e-9]))
+    return windows
 
 
 def at_age(window, age_s: float, period_s: float):
@@ -380,38 +398,85 @@ def shipped_pipeline(intrinsics):
     return EstimationPipeline(models, shipped_pipeline_config(values, intrinsics)), models, category
 
 
-def solved_window(stream, car, window, pipeline, models, category) -> list:
-    """Every stream frame from the car's first detection to the window's end through
-    association, the pipeline (prediction as a hint) and the track's update, as
-    bench_streams' InProcess; per window detection (single-frame error, fused error)."""
+def solved_windows(stream, windows, pipeline, models, category) -> dict:
+    """The stream's frames through association, the pipeline (prediction as a hint) and the
+    track's update, as bench_streams' InProcess: with one car slot from the first window's
+    first detection, with several from the stream's first frame (the other cars' tracks exist,
+    as in bench_streams), to the last window's end. Per car of ``windows`` ({car: window}
+    pairs as :func:`car_windows`), per window detection: the single-frame error and the fused
+    error of the track this detection was associated to (the shape that track publishes with
+    it; NaN when untracked or before a fusion), and what explains it: the track, whether the
+    frame entered the track's fusion (its status, the solver's suspicion), the frames the
+    track's last fusion held (``fused_frames``) and how many of them are this car's
+    (``fused_own``), and the lag of the newest of them (``fused_lag_s``). Per car also the
+    association over its window: the tracks it had, identity switches, untracked detections,
+    and ``wrong_track``: detections associated to a track whose detections (over the whole
+    run) are mostly another car's."""
     from shape_estimator.detections import Detection, Frame
     from shape_estimator.evaluation import shape_error
     from shape_estimator.tracking import TrackerConfig, Trackers
     trackers = Trackers(models, pipeline.config.intrinsics, TrackerConfig())
     basis = stream.basis
-    first, last = window[0][0].index, window[-1][0].index
-    out = {}
+    first = 0 if stream.config.cars > 1 else min(window[0][0].index for _, window in windows)
+    last = max(window[-1][0].index for _, window in windows)
+    wanted = dict(windows)
+    records = {car: {} for car in wanted}
+    holders = {}                                      # track id -> {truth car: detections}
+    fused_by = {}                                     # (track id, stamp_s) -> the car whose frame entered its fusion
     for frame in stream.frames[first:last + 1]:
         stamp_ns = int(round(frame.time_s * 1e9))
         message = Frame(stamp_ns, 'camera_optical_frame',
                         [Detection.create(category, d.keypoints, d.weights, d.detection_id) for d in frame.detections])
         cars = {d.detection_id: d for d in frame.detections}
         for detection, track in trackers.associate(stamp_ns, message.detections):
+            item = cars[detection.index]
             hypothesis = track.prediction(stamp_ns) if track is not None else None
             if hypothesis is not None:
                 detection = replace(detection, hints=(hypothesis,))
             result = pipeline.process_detection(detection)
             estimate = result.camera if result.ok else None
-            fused = None
+            fused, update = None, None
             if track is not None:
-                fused = trackers.update(track, stamp_ns, estimate).fused_coefficients
-            item = cars[detection.index]
-            if item.track_id != car:
+                counts = holders.setdefault(track.track_id, {})
+                counts[item.track_id] = counts.get(item.track_id, 0) + 1
+                update = trackers.update(track, stamp_ns, estimate)
+                fused = update.fused_coefficients
+                if update.fused:
+                    fused_by[(track.track_id, float(stamp_ns) * 1e-9)] = item.track_id    # the term's stamp_s
+            if item.track_id not in wanted:
                 continue
             truth = item.truth.metric_coefficients
             single = shape_error(estimate.coefficients, truth, basis) if estimate is not None else float('nan')
-            out[frame.index] = (single, shape_error(fused, truth, basis) if fused is not None else float('nan'))
-    return [out.get(frame.index, (float('nan'), float('nan'))) for frame, _, _ in window]
+            terms = [] if track is None or track.fusion is None else [t.stamp_s for t in track.fusion.terms]
+            records[item.track_id][frame.index] = {
+                'actual_single': single,
+                'actual_fused': shape_error(fused, truth, basis) if fused is not None else float('nan'),
+                'actual_track': None if track is None else track.track_id,
+                'actual_entered_fusion': bool(update is not None and update.fused),
+                'actual_status': '' if update is None else update.status,
+                'actual_suspect': '' if estimate is None else estimate.suspect,
+                'fused_frames': len(terms),
+                'fused_own': sum(1 for s in terms if fused_by.get((track.track_id, s)) == item.track_id),
+                'fused_lag_s': frame.time_s - max(terms) if terms else float('nan')}
+    majority = {track: max(counts, key=counts.get) for track, counts in holders.items()}
+    missing = {'actual_single': float('nan'), 'actual_fused': float('nan'), 'actual_track': None,
+               'actual_entered_fusion': False, 'actual_status': '', 'actual_suspect': '', 'fused_frames': 0,
+               'fused_own': 0, 'fused_lag_s': float('nan')}
+    out = {}
+    for car, window in windows:
+        frames = [records[car].get(frame.index, missing) for frame, _, _ in window]
+        tracks = [f['actual_track'] for f in frames]
+        used = [t for t in tracks if t is not None]
+        out[car] = {'frames': frames, 'association': {
+            'detections': len(frames), 'untracked': sum(t is None for t in tracks),
+            'tracks': list(dict.fromkeys(used)),
+            'switches': sum(1 for a, b in zip(used, used[1:]) if a != b),
+            'wrong_track': sum(1 for t in used if majority[t] != car),
+            'entered_fusion': sum(f['actual_entered_fusion'] for f in frames),
+            'inconsistent': sum(1 for f in frames if f['actual_status']),
+            'suspect': sum(1 for f in frames if f['actual_suspect']),
+            'failed': sum(1 for f in frames if not np.isfinite(f['actual_single']))}}
+    return out
 
 
 # ---------------------------------------------------------------------------- report
@@ -466,12 +531,66 @@ def car_ratios(car: dict) -> dict:
     return ratios
 
 
+def attach_solved(result: dict, solved: dict, diagnostics: bool = False) -> None:
+    """Join a car's :func:`solved_windows` entry to its bound (:func:`bound_for_car`): per frame
+    the actual single and fused errors, per age the single frames' median and the fused error
+    there; with ``diagnostics`` also the association and fusion records (per frame, per age:
+    the frames the fusion held and this car's share of them, the frames that entered it, the
+    fusion's lag; per car: the association counts)."""
+    for frame, record in zip(result['frames'], solved['frames']):
+        frame['actual_single'], frame['actual_fused'] = record['actual_single'], record['actual_fused']
+        if diagnostics:
+            frame.update({k: v for k, v in record.items() if k not in frame})
+    for entry in result['ages'].values():
+        upto = result['frames'][:entry['index'] + 1]
+        entry['actual_single_median'] = _median([f['actual_single'] for f in upto])
+        entry['actual_fused'] = upto[-1]['actual_fused']
+        if diagnostics:
+            own = solved['frames'][:entry['index'] + 1]
+            entry.update({'actual_fused_frames': own[-1]['fused_frames'], 'actual_fused_own': own[-1]['fused_own'],
+                          'actual_fused_lag_s': own[-1]['fused_lag_s'],
+                          'actual_entered_fusion': sum(f['actual_entered_fusion'] for f in own)})
+    if diagnostics:
+        result['association'] = solved['association']
+
+
+def tracker_summary(chosen: list) -> dict:
+    """Over the cars of a group (with the solver's diagnostics): the association counts, and
+    per age the medians of the fusion's frames against the car's detections, the tracker's
+    fused error over the bound's (ideal fused, Gaussian and simplex known)."""
+    counts = {key: int(sum(c['association'][key] for c in chosen))
+              for key in ('detections', 'untracked', 'switches', 'wrong_track', 'entered_fusion', 'inconsistent',
+                          'suspect', 'failed')}
+    counts['cars_with_wrong_track'] = sum(1 for c in chosen if c['association']['wrong_track'])
+    counts['cars_with_switches'] = sum(1 for c in chosen if c['association']['switches'])
+    out = {'association': counts}
+    for age in (f'{a:g}' for a in AGES_S):
+        entries = [c['ages'][age] for c in chosen if age in c['ages']]
+        out[age] = {
+            'detections': _median([e['frames'] for e in entries]),
+            'fused_frames': _median([e['actual_fused_frames'] for e in entries]),
+            'fused_own': _median([e['actual_fused_own'] for e in entries]),
+            'entered_fusion': _median([e['actual_entered_fusion'] for e in entries]),
+            'fused_lag_s': _median([e['actual_fused_lag_s'] for e in entries]),
+            'fused_over_ideal_fused': _median([e['actual_fused'] / e['fused_free'][0] for e in entries]),
+            'fused_over_ideal_fused_truncated': _median([e['actual_fused'] / e.get('fused_free_truncated', np.nan)
+                                                         for e in entries]),
+            'measured_over_ideal_ratio': _median([c['ratios'][age]['measured']
+                                                  / c['ratios'][age]['ideal_free_unconstrained']
+                                                  for c in chosen if age in c['ratios']])}
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seeds', type=int, default=None, help=f'streams per trajectory and rate (default {DEFAULT_SEEDS})')
     parser.add_argument('--draws', type=int, default=None, help=f'posterior draws (default {DEFAULT_DRAWS})')
-    parser.add_argument('--trajectories', default=','.join(DEFAULT_TRAJECTORIES),
-                        help=f'comma-separated subset of {",".join(TRAJECTORIES)}')
+    parser.add_argument('--trajectories', default=None,
+                        help=f'comma-separated subset of {",".join(TRAJECTORIES)} (default '
+                             f'{",".join(DEFAULT_TRAJECTORIES)}; with --cars > 1: mixed)')
+    parser.add_argument('--cars', type=int, default=1,
+                        help='car slots per stream (default 1: the first car seen for 5 s of each stream; more: '
+                             'every car seen for 5 s, the association and fusion per car in the JSON)')
     parser.add_argument('--rates', default=','.join(f'{r:g}' for r in RATES_HZ), help='frame rates, Hz')
     parser.add_argument('--truncated-draws', type=int, default=None,
                         help=f'data draws per frame of the estimator that knows the simplex (default '
@@ -485,15 +604,20 @@ def main(argv=None) -> int:
     draws = args.draws if args.draws is not None else QUICK_DRAWS if args.quick else DEFAULT_DRAWS
     truncated_draws = (args.truncated_draws if args.truncated_draws is not None
                        else QUICK_TRUNCATED_DRAWS if args.quick else DEFAULT_TRUNCATED_DRAWS)
-    trajectories = [t.strip() for t in args.trajectories.split(',') if t.strip()]
+    if args.cars < 1:
+        raise SystemExit(f'--cars: expected a positive integer, got {args.cars}')
+    several = args.cars > 1
+    names = (args.trajectories if args.trajectories is not None
+             else 'mixed' if several else ','.join(DEFAULT_TRAJECTORIES))
+    trajectories = [t.strip() for t in names.split(',') if t.strip()]
     if not trajectories or any(t not in TRAJECTORIES for t in trajectories):
         raise SystemExit(f'--trajectories: choose from {", ".join(TRAJECTORIES)}')
     try:
         rates = [float(r) for r in args.rates.split(',') if r.strip()]
     except ValueError:
         raise SystemExit(f'--rates: expected numbers, got {args.rates!r}') from None
-    path = Path(args.json) if args.json else RESULTS_DIR / ('fusion_bound_quick.json' if args.quick
-                                                            else 'fusion_bound.json')
+    stem = 'fusion_bound' + (f'_{args.cars}cars' if several else '')
+    path = Path(args.json) if args.json else RESULTS_DIR / (f'{stem}_quick.json' if args.quick else f'{stem}.json')
     from shape_estimator.models import load_model
     from shape_estimator.resources import resolve_share_path
     from shape_estimator.synth import StreamConfig
@@ -503,40 +627,40 @@ def main(argv=None) -> int:
     K = model.num_shapes
     U = sum_zero_basis(K)
     normals = np.random.default_rng(args.seed).standard_normal((draws, K - 1))
-    intrinsics = StreamConfig(**STREAM_OPTIONS).intrinsics
+    intrinsics = StreamConfig(**stream_options(args.cars)).intrinsics
     solver = None if args.no_solver else shipped_pipeline(intrinsics)
     cars, skipped, compact = [], [], []
     for trajectory in trajectories:
         for rate in rates:
             for index in range(seeds):
-                stream = draw(model, trajectory, rate, index, args.seed)
-                chosen = car_window(stream, max(AGES_S))
+                stream = draw(model, trajectory, rate, index, args.seed, cars=args.cars)
+                windows = car_windows(stream, max(AGES_S))
+                if not several:
+                    windows = windows[:1]                 # one slot: the first car seen that long
                 info = {'trajectory': trajectory, 'rate_hz': rate, 'index': index, 'seed': stream.seed}
-                if chosen is None:
+                if not windows:
                     skipped.append(info)
                     continue
-                car, window = chosen
-                result = bound_for_car(stream, window, U, normals, args.seed, truncated_draws)
-                result.update(info, car=car, pattern=stream.cars[car].pattern,
-                              mean_shape_error_m=float(np.mean(shape_errors(np.full((1, K), 1.0 / K),
-                                                                            stream.cars[car].metric_coefficients,
-                                                                            stream.basis))))
-                if solver is not None:
-                    actual = solved_window(stream, car, window, *solver)
-                    for frame, (single, fused) in zip(result['frames'], actual):
-                        frame['actual_single'], frame['actual_fused'] = single, fused
-                    for entry in result['ages'].values():
-                        upto = result['frames'][:entry['index'] + 1]
-                        entry['actual_single_median'] = _median([f['actual_single'] for f in upto])
-                        entry['actual_fused'] = upto[-1]['actual_fused']
-                result['ratios'] = car_ratios(result)
-                cars.append(result)
-                compact.append(dict(result, frames=columns(result['frames'])))
-                r1, r5 = result['ratios'].get('1', {}), result['ratios'].get('5', {})
-                print(f'  {trajectory:11s} {rate:4g} Hz #{index}: ideal fused/single 1 s '
-                      f'{_f(r1.get("ideal_free_unconstrained"))}, 5 s {_f(r5.get("ideal_free_unconstrained"))}'
-                      + (f'; measured {_f(r1.get("measured"))} / {_f(r5.get("measured"))}' if solver else '')
-                      + f' ({time.perf_counter() - started:.0f} s)', flush=True)
+                solved = solved_windows(stream, windows, *solver) if solver is not None else {}
+                for car, window in windows:
+                    result = bound_for_car(stream, window, U, normals, args.seed, truncated_draws)
+                    result.update(info, car=car, pattern=stream.cars[car].pattern,
+                                  mean_shape_error_m=float(np.mean(shape_errors(np.full((1, K), 1.0 / K),
+                                                                                stream.cars[car].metric_coefficients,
+                                                                                stream.basis))))
+                    if solver is not None:
+                        attach_solved(result, solved[car], several)
+                    result['ratios'] = car_ratios(result)
+                    cars.append(result)
+                    compact.append(dict(result, frames=columns(result['frames'])))
+                    r1, r5 = result['ratios'].get('1', {}), result['ratios'].get('5', {})
+                    print(f'  {trajectory:11s} {rate:4g} Hz #{index}' + (f' car {car}' if several else '') +
+                          f': ideal fused/single 1 s {_f(r1.get("ideal_free_unconstrained"))}, 5 s '
+                          f'{_f(r5.get("ideal_free_unconstrained"))}'
+                          + (f'; measured {_f(r1.get("measured"))} / {_f(r5.get("measured"))}' if solver else '')
+                          + (f'; wrong track {result["association"]["wrong_track"]}, switches '
+                             f'{result["association"]["switches"]}' if several and solver else '')
+                          + f' ({time.perf_counter() - started:.0f} s)', flush=True)
     groups = [(t, rate) for t in trajectories for rate in rates] + [('all', None)]
     table = {}
     rows = []
@@ -567,6 +691,8 @@ def main(argv=None) -> int:
                 'determined_plane': _median([c['ages'][age]['determined_plane'] for c in chosen if age in c['ages']]),
                 'share_at_most_target': {k: float(np.mean([c['ratios'][age].get(k, np.inf) <= TARGET
                                                            for c in chosen if age in c['ratios']])) for k in keys}})
+        if several and solver is not None:
+            summary['tracker'] = tracker_summary(chosen)
         table[name] = summary
         s1, s5 = summary['1'], summary['5']
 
@@ -595,6 +721,30 @@ def main(argv=None) -> int:
           'solver\'s single-frame median; height / plane known: ideal÷ideal with the car\'s height above the road /\n'
           'the road plane (height and up axis) known; measured: the tracker\'s fused shape over the actual single\n'
           f'frames. single m: median single-frame error after 1 s, ideal / shipped solver. Target: at most {TARGET}.')
+    if several and solver is not None:
+        tracker_rows = []
+        for name, summary in table.items():
+            t = summary['tracker']
+            a = t['association']
+            tracker_rows.append([name, str(summary['cars']), str(a['detections']),
+                                 f'{a["wrong_track"]} ({a["cars_with_wrong_track"]} cars)',
+                                 f'{a["switches"]} ({a["cars_with_switches"]} cars)', str(a['untracked']),
+                                 f'{_f(t["1"]["fused_own"], 0)} of {_f(t["1"]["detections"], 0)} / '
+                                 f'{_f(t["5"]["fused_own"], 0)} of {_f(t["5"]["detections"], 0)}',
+                                 f'{_f(t["1"]["fused_lag_s"])} / {_f(t["5"]["fused_lag_s"])}',
+                                 f'{_f(t["1"]["fused_over_ideal_fused_truncated"])} / '
+                                 f'{_f(t["5"]["fused_over_ideal_fused_truncated"])}',
+                                 f'{_f(t["1"]["measured_over_ideal_ratio"])} / '
+                                 f'{_f(t["5"]["measured_over_ideal_ratio"])}'])
+        print()
+        print(format_table(['trajectory rate', 'cars', 'detections', 'wrong track', 'switches', 'untracked',
+                            'own frames fused 1 s / 5 s', 'fusion lag s', 'fused ÷ bound', 'measured ÷ ideal÷ideal'],
+                           tracker_rows))
+        print('Per car over its window (up to 5 s): detections associated to a track whose detections are mostly\n'
+              'another car\'s, identity switches, untracked detections; medians over the cars: of the detections up\n'
+              'to 1 s / 5 s, the ones in the fusion the published shape came from, its newest frame\'s lag; the\n'
+              'tracker\'s fused error over the ideal fused error (simplex known); the measured ratio over\n'
+              'ideal÷ideal.')
     report = {
         'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
         'source': source_state(),
@@ -603,7 +753,8 @@ def main(argv=None) -> int:
         'wall_s': time.perf_counter() - started, 'quick': args.quick,
         'parameters': {'seed': args.seed, 'seeds': seeds, 'draws': draws, 'trajectories': trajectories,
                        'truncated_draws': truncated_draws, 'rates_hz': rates, 'ages_s': list(AGES_S), 'outlier_rate': OUTLIER_RATE,
-                       'duration_s': DURATION_S, 'stream_options': STREAM_OPTIONS, 'variants': list(VARIANTS),
+                       'duration_s': DURATION_S, 'stream_options': stream_options(args.cars),
+                       'variants': list(VARIANTS),
                        'num_shapes': K, 'coefficient_variance': coefficient_variance(K),
                        'solver': None if solver is None else 'EstimationPipeline(config/params.yaml) + Trackers',
                        'target': TARGET},

@@ -10,9 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.bench_fusion_bound import (VARIANTS, coefficient_variance, expected_errors, frame_jacobian,
-                                      nuisance_directions, project_simplex, sample_errors, schur_information,
-                                      sum_zero_basis, truncated_posterior_means)
+from bench.bench_fusion_bound import (VARIANTS, car_windows, coefficient_variance, draw, expected_errors,
+                                      frame_jacobian, nuisance_directions, project_simplex, sample_errors,
+                                      schur_information, stream_options, sum_zero_basis, truncated_posterior_means)
+from bench.bench_streams import SETTINGS
+from bench.bench_streams import STREAM_OPTIONS as STREAMS_OPTIONS
 from shape_estimator.evaluation import shape_error
 from shape_estimator.models import load_model
 from shape_estimator.perspective import ImageModel, PerspectiveFit, shape_information
@@ -158,3 +160,44 @@ def test_the_simplex_projection_is_the_nearest_point():
         assert np.all(v[p == 0] - theta[0] <= 1e-12)
     inside = rng.dirichlet(np.ones(6), size=20)
     np.testing.assert_allclose(project_simplex(inside), inside, atol=1e-12)
+
+
+def test_every_car_seen_for_five_seconds_gets_a_window_of_its_own_detections():
+    # a stream of bench_streams' 3cars_10hz kind (three slots, 'mixed'), as the bench draws it
+    stream = draw(CAR, 'mixed', 10.0, 0, 16, cars=3)
+    assert stream.config.cars == 3 and stream.config.trajectory == 'mixed'
+    assert stream_options(3) == dict(STREAMS_OPTIONS, cars=SETTINGS['3cars_10hz']['cars'])
+    period = 1.0 / stream.config.rate_hz
+    # the truth: per car, the frames it is detected in
+    detected = {}
+    for frame in stream.frames:
+        for d in frame.detections:
+            detected.setdefault(d.track_id, []).append(frame)
+    long_seen = {car for car, frames in detected.items() if frames[-1].time_s - frames[0].time_s >= 5.0 - 1e-9}
+    windows = car_windows(stream, 5.0)
+    cars = [car for car, _ in windows]
+    assert len(cars) >= 2 and len(set(cars)) == len(cars)
+    assert set(cars) == long_seen                                   # every such car, and only those
+    firsts = [detected[car][0].index for car in cars]
+    assert firsts == sorted(firsts)                                 # in the order of their first detections
+    for car, window in windows:
+        frames = detected[car]
+        first_s = frames[0].time_s
+        assert frames[-1].time_s - first_s >= 5.0 - 1e-9
+        # only this car's detections, one per frame, each the frame's detection of this car
+        assert all(d.track_id == car for _, d, _ in window)
+        assert all(any(other is d for other in f.detections) for f, d, _ in window)
+        assert len({f.index for f, _, _ in window}) == len(window)
+        # all of them from its first detection up to 5 s (and one period)
+        expected = [f.index for f in frames if f.time_s - first_s < 5.0 + period - 1e-9]
+        assert [f.index for f, _, _ in window] == expected
+        np.testing.assert_allclose([age for _, _, age in window], [f.time_s - first_s for f, _, _ in window])
+        assert window[0][2] == 0.0 and window[-1][2] < 5.0 + period
+        assert len({d.truth.metric_coefficients.tobytes() for _, d, _ in window}) == 1   # one car's shape
+    # the other cars of the stream are not seen that long
+    for car in set(detected) - set(cars):
+        assert detected[car][-1].time_s - detected[car][0].time_s < 5.0 - 1e-9
+    # one slot: the same streams as before the option (the seed sequence without the slot count)
+    one = draw(CAR, 'pass', 10.0, 2, 16)
+    sequence = np.random.SeedSequence([16, 0, 10, 200, 2])
+    assert one.seed == int(sequence.generate_state(1)[0] & 0x7FFFFFFF) and one.config.cars == 1
