@@ -30,7 +30,9 @@ PointCloud2 'detection' field) names its track; otherwise the Hungarian assignme
 median image distance between a detection's visible keypoints and the track's predicted
 keypoints (the track's shape projected at the predicted pose through the camera: the pinhole
 with intrinsics, weak perspective without; before the first estimate, the keypoints of the
-track's last detection), confirmed tracks first, then tentative ones, each pair within the
+track's last detection), one assignment over all tracks in which a tentative track's cost
+counts TENTATIVE_COST_FACTOR times (a confirmed track keeps a detection a new track fits about
+as well), each pair within the
 gate max(gate_px, gate_fraction x the predicted image's bounding-box diagonal), grown by
 (prediction horizon) / gate_growth_s of itself (twice that for a track without a pose yet).
 
@@ -134,6 +136,12 @@ _INFEASIBLE = 1e12
 # being solved (the node keeps several frames in the solvers): identity switches at 40 %.
 POSED_COST_QUANTILE = 0.5
 UNPOSED_COST_QUANTILE = 0.25
+# A tentative track's association cost counts this many times a confirmed track's. Before,
+# confirmed tracks were assigned first: a car that had just left the image, its track still
+# coasting with a gate grown to 620 px, took the detection of a car entering 505 px away on
+# the other side, whose own new track was 61 px away (an identity switch, and 83 of the old
+# car's frames in the new car's fused shape).
+TENTATIVE_COST_FACTOR = 2.0
 # simplex_qp's relative ridge.
 RIDGE = 1e-10
 # joint_fusion: Gauss-Newton rounds at most per fusion, how far (max |c_f - c|) a frame's model
@@ -793,6 +801,14 @@ class Track:
     def position(self) -> np.ndarray | None:
         return self.poses[-1][2] if self.poses else None
 
+    def restart_fusion(self) -> None:
+        """Forget the fused frames and the fused shape (the shape starts anew from the next frames)."""
+        self.terms.clear()
+        self._fused = self._fused_mode = self._fused_chains = None
+        self.fusion = None
+        self._fused_valid = False
+        self._fused_at_s = None
+
     @property
     def fusion_lag_s(self) -> float:
         """How far (stream time) the newest fused frame is ahead of the last fusion: 0 when the
@@ -995,11 +1011,8 @@ class Tracker:
                 if track is not None and track.alive:
                     matched[i] = track
         else:
-            remaining = list(usable)
-            for group in ([t for t in self.tracks if t.confirmed], [t for t in self.tracks if not t.confirmed]):
-                for i, track in self._hungarian(stamp_ns, [detections[i] for i in remaining], group):
-                    matched[remaining[i]] = track
-                remaining = [i for i in remaining if i not in matched]
+            for i, track in self._hungarian(stamp_ns, [detections[i] for i in usable], self.tracks):
+                matched[usable[i]] = track
         seen = set()
         for i, track in matched.items():
             detection = detections[i]
@@ -1072,10 +1085,11 @@ class Tracker:
             predicted = track.predicted_keypoints(stamp_ns)
             gate = self.gate(track, predicted, stamp_ns)
             quantile = POSED_COST_QUANTILE if track.poses else UNPOSED_COST_QUANTILE
+            factor = 1.0 if track.confirmed else TENTATIVE_COST_FACTOR
             for i, detection in enumerate(detections):
                 value = self.association_cost(detection, predicted, quantile)
                 if value <= gate:
-                    cost[i, j] = value
+                    cost[i, j] = factor * value
         rows, columns = linear_sum_assignment(cost)
         return [(int(i), tracks[j]) for i, j in zip(rows, columns) if cost[i, j] < _INFEASIBLE]
 
@@ -1112,6 +1126,9 @@ class Tracker:
                     track.poses.append(pending)
                 track.pending = []
                 adopted = True
+                # The frames fused so far disagree with the adopted poses: another object took
+                # the track, or the earlier poses were wrong. Either way their shape is not this one's.
+                track.restart_fusion()
         if adopted:
             if track.poses and stamp_s < track.poses[-1][0]:
                 pass                                  # an older frame than the track's newest: no motion

@@ -396,17 +396,48 @@ def test_two_consistent_surprises_are_adopted():
     (_, track), = tracker.associate(0, detections_of(frame))
     rotation, position = road_rotation(0.2, 0.1, 0.0), np.array([0.0, 1.0, 15.0])
 
-    def at(rotation_):
+    def at(rotation_):      # with a shape term (information, gradient), so that consistent frames are fused
         return SimpleNamespace(rotation=rotation_, position=position, coefficients=np.full(K, 1 / K), suspect='',
-                               shape_information=None, shape_gradient=None, prior_weight=0.0)
+                               shape_information=np.eye(K), shape_gradient=np.zeros(K), prior_weight=0.0)
     for step in range(3):
-        tracker.update(track, step * 100_000_000, at(rotation))
+        assert tracker.update(track, step * 100_000_000, at(rotation)).fused
+    assert len(track.terms) == 3 and track.fused_coefficients is not None
     turned = exp_so3([0.0, np.pi / 2, 0.0]) @ rotation
     first = tracker.update(track, 300_000_000, at(turned))
-    assert first.status and not first.adopted
+    assert first.status and not first.adopted and len(track.terms) == 3
     second = tracker.update(track, 400_000_000, at(turned))
     assert second.status and second.adopted
     assert rotation_angle_deg(track.predicted_pose(500_000_000)[0], turned) < 1e-6
+    # The frames fused before disagree with the adopted poses: the fused shape starts anew.
+    assert len(track.terms) == 0 and track.fused_coefficients is None
+    assert tracker.update(track, 500_000_000, at(turned)).fused and len(track.terms) == 1
+
+
+def test_a_coasting_track_does_not_take_a_new_car_its_own_new_track_fits():
+    """A car leaves the image while another enters 500 px away: the leaving car's confirmed
+    track, coasting with its gate grown, must not take the entering car's detection from the
+    entering car's own (tentative) track, which fits it within 10 px."""
+    tracker = Tracker('car', CAR, INTRINSICS)
+    grid = np.stack(np.meshgrid(np.linspace(0.0, 800.0, 5), np.linspace(0.0, 300.0, 4)), -1).reshape(-1, 2)
+    leaving = np.full((CAR.num_keypoints, 2), np.nan)
+    leaving[:len(grid)] = grid + [900.0, 300.0]
+    weights = np.isfinite(leaving[:, 0]).astype(float)
+
+    def detection(keypoints, index):
+        return Detection.create('car', np.nan_to_num(keypoints), weights, index)
+    step = 100_000_000
+    tracks = [tracker.associate(i * step, [detection(leaving + [5.0 * i, 0.0], 0)])[0][1] for i in range(4)]
+    assert len({t.track_id for t in tracks}) == 1 and tracks[0].confirmed
+    entering = leaving - [500.0, 0.0]
+    pairs = tracker.associate(4 * step, [detection(leaving + [20.0, 0.0], 0), detection(entering, 1)])
+    new_track = pairs[1][1]
+    assert new_track is not tracks[0] and not new_track.confirmed
+    # The leaving car is gone; the entering one moved 10 px. Within the coasting track's gate:
+    gate = tracker.gate(tracks[0], tracks[0].predicted_keypoints(5 * step), 5 * step)
+    moved = entering + [10.0, 0.0]
+    assert tracker.association_cost(detection(moved, 1), tracks[0].predicted_keypoints(5 * step), 0.25) < gate
+    (_, track), = tracker.associate(5 * step, [detection(moved, 1)])
+    assert track is new_track
 
 
 @functools.lru_cache(maxsize=None)
