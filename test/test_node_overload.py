@@ -26,16 +26,37 @@ NODE = 'overload_estimator'
 WORKERS = max(1, yaml.safe_load(DEFAULT_PARAMS.read_text())['/**']['ros__parameters'].get('solver_processes', 0))
 
 
-def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
-    rng = np.random.default_rng(0)
+def toy_node(tmp_path, name: str, seed: int, **parameters):
+    """(model, started node) of a 12-keypoint, 3-shape toy model with PolygonStamped input
+    and a debug solve delay, its input remapped to /<name>/keypoints."""
+    rng = np.random.default_rng(seed)
     base = rng.uniform(-1.0, 1.0, size=(12, 3))
     model = BasisModel(name='toy', units='m', keypoint_names=tuple(f'k{i}' for i in range(12)),
                        shapes=base[None] + 0.3 * rng.normal(size=(3, 12, 3)))
     save_model(model, tmp_path / 'toy.yaml')
     node = NodeProcess(dict(input_type='polygon_stamped', input_qos='reliable', categories=['toy'],
                             model_files=[str(tmp_path / 'toy.yaml')], default_category='toy', noise_bound=3.0,
-                            debug_solve_delay_s=SOLVE_DELAY_S),
-                       remaps=[('__node', NODE), ('keypoints', f'/{NODE}/keypoints')]).start()
+                            **parameters),
+                       remaps=[('__node', name), ('keypoints', f'/{name}/keypoints')]).start()
+    return model, node
+
+
+def one_detection_message(model):
+    scene = generate_scene(model, SceneConfig(camera='weak'), 1)
+    return polygon_stamped_from_frame(Frame(0, 'cam', [Detection.create('toy', scene.keypoints, scene.weights, 0)]))
+
+
+def stop(node, peer) -> tuple[int, str]:
+    """Close the peer, stop the node: (exit code, log)."""
+    peer.close()
+    code = node.stop()
+    log = node.log()
+    node.close()
+    return code, log
+
+
+def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
+    model, node = toy_node(tmp_path, NODE, 0, debug_solve_delay_s=SOLVE_DELAY_S)
     peer = TestPeer('overload_peer')
     try:
         certificates = peer.subscribe(DiagnosticArray, f'/{NODE}/certificates')
@@ -46,9 +67,7 @@ def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
         peer.wait_for_subscribers(publisher, timeout_s=60.0)
         peer.wait_for_publishers(f'/{NODE}/certificates', timeout_s=60.0)
         time.sleep(0.5)
-        scene = generate_scene(model, SceneConfig(camera='weak'), 1)
-        message = polygon_stamped_from_frame(Frame(0, 'cam', [Detection.create('toy', scene.keypoints,
-                                                                                scene.weights, 0)]))
+        message = one_detection_message(model)
         sent_at = []                         # monotonic send time of frame i (its stamp nanosec is i)
         rss = {}
         start = time.monotonic()
@@ -66,10 +85,7 @@ def test_overload_keeps_the_newest_frames_with_bounded_memory(tmp_path):
         time.sleep(3 * SOLVE_DELAY_S + 2.5)            # the last frame, and a health report after it
         assert node.running(), node.log()
     finally:
-        peer.close()
-        code = node.stop()
-        log = node.log()
-        node.close()
+        code, log = stop(node, peer)
     assert code == 0 and 'Traceback' not in log, log
     assert elapsed < DURATION_S * 1.2, f'the test publisher could not keep 50 Hz ({elapsed:.1f} s)'
 
@@ -107,16 +123,9 @@ def test_a_burst_waits_for_the_free_solver_slots_instead_of_being_dropped(tmp_pa
     that stalled and caught up), is answered in full with queue_depth 1: the frames wait for
     the solver slots that are free. A longer burst while every slot is busy drops the oldest."""
     from shape_estimator.node import FRAMES_IN_FLIGHT_PER_PROCESS
-    rng = np.random.default_rng(1)
-    base = rng.uniform(-1.0, 1.0, size=(12, 3))
-    model = BasisModel(name='toy', units='m', keypoint_names=tuple(f'k{i}' for i in range(12)),
-                       shapes=base[None] + 0.3 * rng.normal(size=(3, 12, 3)))
-    save_model(model, tmp_path / 'toy.yaml')
     node_name = 'burst_estimator'
-    node = NodeProcess(dict(input_type='polygon_stamped', input_qos='reliable', categories=['toy'],
-                            model_files=[str(tmp_path / 'toy.yaml')], default_category='toy', noise_bound=3.0,
-                            solver_processes=2, queue_depth=1, tracking=False, debug_solve_delay_s=0.3),
-                       remaps=[('__node', node_name), ('keypoints', f'/{node_name}/keypoints')]).start()
+    model, node = toy_node(tmp_path, node_name, 1, solver_processes=2, queue_depth=1, tracking=False,
+                           debug_solve_delay_s=0.3)
     peer = TestPeer('burst_peer')
     room = 1 + FRAMES_IN_FLIGHT_PER_PROCESS * 2
     try:
@@ -125,9 +134,7 @@ def test_a_burst_waits_for_the_free_solver_slots_instead_of_being_dropped(tmp_pa
         peer.wait_for_subscribers(publisher, timeout_s=60.0)
         peer.wait_for_publishers(f'/{node_name}/certificates', timeout_s=60.0)
         time.sleep(0.5)
-        scene = generate_scene(model, SceneConfig(camera='weak'), 1)
-        message = polygon_stamped_from_frame(Frame(0, 'cam', [Detection.create('toy', scene.keypoints,
-                                                                                scene.weights, 0)]))
+        message = one_detection_message(model)
 
         def burst(first, count):
             for i in range(first, first + count):
@@ -142,10 +149,7 @@ def test_a_burst_waits_for_the_free_solver_slots_instead_of_being_dropped(tmp_pa
         time.sleep(4 * 0.3 + 2.0)
         assert node.running(), node.log()
     finally:
-        peer.close()
-        code = node.stop()
-        log = node.log()
-        node.close()
+        code, log = stop(node, peer)
     assert code == 0 and 'Traceback' not in log, log
     assert first_burst == list(range(room))
     second = sorted(m.header.stamp.nanosec for m in certificates.messages if m.header.stamp.nanosec >= 1000)
