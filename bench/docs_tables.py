@@ -584,15 +584,19 @@ def status_table() -> str:
 
 
 def _fusion_bound_note() -> str:
-    """'; any estimator: ...' from the information bound on the same ratio (fusion_bound.json),
-    the Gaussian and the simplex-known ideal estimators, after 1 s / 5 s."""
-    bound = _results('fusion_bound.json')
-    if not bound:
-        return ''
-    overall = bound['summary']['all']
-    spans = [_span([overall[age][f'ideal_free_{kind}'] for kind in ('unconstrained', 'truncated')],
-                   lambda v: f'{v:.2f}') for age in ('1', '5')]
-    return f'; any estimator (information bound, `bench_fusion_bound.py`): {spans[0]} / {spans[1]}'
+    """'; any estimator: ...' from the information bound on the same ratio, on the one-car
+    (fusion_bound.json) and the three-car streams (fusion_bound_3cars.json): the Gaussian and
+    the simplex-known ideal estimators, after 1 s / 5 s."""
+    parts = []
+    for name, streams in (('fusion_bound.json', 'one car'), ('fusion_bound_3cars.json', 'three cars')):
+        bound = _results(name)
+        if not bound:
+            continue
+        overall = bound['summary']['all']
+        spans = [_span([overall[age][f'ideal_free_{kind}'] for kind in ('unconstrained', 'truncated')],
+                       lambda v: f'{v:.2f}') for age in ('1', '5')]
+        parts.append(f'{streams} {spans[0]} / {spans[1]}')
+    return f'; any estimator (information bound, `bench_fusion_bound.py`): {", ".join(parts)}' if parts else ''
 
 
 RENDERERS = {
