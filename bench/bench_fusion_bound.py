@@ -581,6 +581,15 @@ def tracker_summary(chosen: list) -> dict:
     return out
 
 
+def car_groups(cars, trajectories, rates):
+    """(name, cars) of each trajectory x rate that has cars, then ('all', every car)."""
+    for trajectory, rate in [(t, r) for t in trajectories for r in rates] + [('all', None)]:
+        chosen = [c for c in cars if (trajectory == 'all' or c['trajectory'] == trajectory)
+                  and (rate is None or c['rate_hz'] == rate)]
+        if chosen:
+            yield (trajectory if rate is None else f'{trajectory} {rate:g} Hz'), chosen
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seeds', type=int, default=None, help=f'streams per trajectory and rate (default {DEFAULT_SEEDS})')
@@ -661,15 +670,9 @@ def main(argv=None) -> int:
                           + (f'; wrong track {result["association"]["wrong_track"]}, switches '
                              f'{result["association"]["switches"]}' if several and solver else '')
                           + f' ({time.perf_counter() - started:.0f} s)', flush=True)
-    groups = [(t, rate) for t in trajectories for rate in rates] + [('all', None)]
     table = {}
     rows = []
-    for trajectory, rate in groups:
-        chosen = [c for c in cars if (trajectory == 'all' or c['trajectory'] == trajectory)
-                  and (rate is None or c['rate_hz'] == rate)]
-        if not chosen:
-            continue
-        name = trajectory if rate is None else f'{trajectory} {rate:g} Hz'
+    for name, chosen in car_groups(cars, trajectories, rates):
         summary = {'cars': len(chosen)}
         for age in (f'{a:g}' for a in AGES_S):
             keys = sorted({k for c in chosen for k in c['ratios'].get(age, {})})

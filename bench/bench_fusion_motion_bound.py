@@ -74,7 +74,7 @@ sys.path.insert(0, str(REPO_ROOT))
 
 from bench.bench_fusion_bound import (AGES_S, DEFAULT_DRAWS, DEFAULT_SEED, DEFAULT_SEEDS,  # noqa: E402
                                       DEFAULT_TRAJECTORIES, RATES_HZ, STREAM_OPTIONS, TARGET, at_age,
-                                      bound_for_car, car_windows, coefficient_variance, draw, expected_errors,
+                                      bound_for_car, car_groups, car_windows, coefficient_variance, draw, expected_errors,
                                       frame_jacobian, sum_zero_basis, write_results)
 from bench.common import RESULTS_DIR, format_table, machine_info  # noqa: E402
 
@@ -337,14 +337,8 @@ def main(argv=None) -> int:
                       ' '.join(f'{k} {a1.get("ratio_" + k, float("nan")):.3f}' for k in labels) + ' | 5 s ' +
                       ' '.join(f'{k} {a5.get("ratio_" + k, float("nan")):.3f}' for k in labels) +
                       f' ({time.perf_counter() - started:.0f} s)', flush=True)
-    groups = [(t, r) for t in trajectories for r in rates] + [('all', None)]
     summary, rows = {}, []
-    for trajectory, rate in groups:
-        chosen = [c for c in cars if (trajectory == 'all' or c['trajectory'] == trajectory)
-                  and (rate is None or c['rate_hz'] == rate)]
-        if not chosen:
-            continue
-        name = trajectory if rate is None else f'{trajectory} {rate:g} Hz'
+    for name, chosen in car_groups(cars, trajectories, rates):
         s = {'cars': len(chosen)}
         for age in (f'{a:g}' for a in AGES_S):
             entries = [c['ages'][age] for c in chosen if age in c['ages']]
