@@ -81,7 +81,6 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as the Makefile's RUN_ENV (before numpy)
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
@@ -93,8 +92,7 @@ from scipy.special import ndtr, ndtri  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.bench_node_rate import source_state  # noqa: E402
-from bench.common import RESULTS_DIR, format_table, machine_info, write_json  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, run_record, write_json  # noqa: E402
 from shape_estimator.camera import Intrinsics  # noqa: E402
 from shape_estimator.perspective import ImageModel, image_jacobian  # noqa: E402
 
@@ -749,11 +747,7 @@ def main(argv=None) -> int:
               'tracker\'s fused error over the ideal fused error (simplex known); the measured ratio over\n'
               'ideal÷ideal.')
     report = {
-        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source': source_state(),
-        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
-        'load_average': {'before': list(load_before), 'after': list(os.getloadavg())},
-        'wall_s': time.perf_counter() - started, 'quick': args.quick,
+        **run_record(started, load_before), 'quick': args.quick,
         'parameters': {'seed': args.seed, 'seeds': seeds, 'draws': draws, 'trajectories': trajectories,
                        'truncated_draws': truncated_draws, 'rates_hz': rates, 'ages_s': list(AGES_S), 'outlier_rate': OUTLIER_RATE,
                        'duration_s': DURATION_S, 'stream_options': stream_options(args.cars),

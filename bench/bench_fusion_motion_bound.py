@@ -61,7 +61,6 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -76,7 +75,7 @@ from bench.bench_fusion_bound import (AGES_S, DEFAULT_DRAWS, DEFAULT_SEED, DEFAU
                                       DEFAULT_TRAJECTORIES, RATES_HZ, STREAM_OPTIONS, TARGET, at_age,
                                       bound_for_car, car_groups, car_windows, coefficient_variance, draw, expected_errors,
                                       frame_jacobian, sum_zero_basis, write_results)
-from bench.common import RESULTS_DIR, format_table, machine_info  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, run_record  # noqa: E402
 
 DEFAULT_WINDOWS_S = (0.2, 0.5, 1.0)
 
@@ -313,6 +312,7 @@ def main(argv=None) -> int:
     from shape_estimator.models import load_model
     from shape_estimator.resources import resolve_share_path
     started = time.perf_counter()
+    load_before = os.getloadavg()
     model = load_model(resolve_share_path('config/models/car.yaml'))
     K = model.num_shapes
     U = sum_zero_basis(K)
@@ -375,9 +375,7 @@ def main(argv=None) -> int:
     check = max(summary['all'][a]['free_check_max_rel_diff'] for a in ('1', '5'))
     print(f'\nfree check: max |fused_free / bench_fusion_bound fused_free - 1| = {check:.2e}')
     report = {
-        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
-        'wall_s': time.perf_counter() - started,
+        **run_record(started, load_before),
         'parameters': {'seed': args.seed, 'seeds': args.seeds, 'draws': args.draws, 'windows_s': windows_s,
                        'trajectories': trajectories, 'rates_hz': rates, 'ages_s': list(AGES_S),
                        'stream_options': STREAM_OPTIONS, 'num_shapes': K, 'target': TARGET,

@@ -50,7 +50,7 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.common import RESULTS_DIR, format_table, frozen_heap, machine_info, write_json  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, frozen_heap, machine_info, source_state, write_json  # noqa: E402
 from shape_estimator.cli.common import stop_process  # noqa: E402
 
 DDS_PROFILE = REPO_ROOT / 'config' / 'fastdds_localhost.xml'
@@ -269,20 +269,6 @@ def wait_idle(peer: Peer, after_wall_ns: int, timeout_s: float):
                 return True, values
         time.sleep(0.05)
     return False, values
-
-
-def source_state() -> dict:
-    """The commit and the uncommitted changes of the source tree the node runs from (the solver
-    may be work in progress)."""
-    def git(*args):
-        try:
-            return subprocess.run(['git', *args], cwd=REPO_ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout.rstrip('\n')
-        except (OSError, subprocess.SubprocessError):
-            return None
-    status = git('status', '--porcelain', '--', 'shape_estimator', 'msg_adapters', 'config')
-    return {'commit': git('rev-parse', 'HEAD'),
-            'uncommitted': [line[3:] for line in status.splitlines() if line.strip()] if status else []}
 
 
 def make_messages(count: int, seed: int):

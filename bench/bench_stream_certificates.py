@@ -44,7 +44,6 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as the Makefile's RUN_ENV (before numpy)
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
@@ -55,11 +54,10 @@ import numpy as np  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.bench_node_rate import source_state  # noqa: E402
 from bench.bench_streams import STREAM_OPTIONS, stream_frame  # noqa: E402
 from bench.bench_vs_pnp import (parse_list, shipped_models, shipped_node_parameters,  # noqa: E402
                                 shipped_pipeline_config, write_results)
-from bench.common import RESULTS_DIR, format_table, machine_info, median  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, median, run_record  # noqa: E402
 from shape_estimator.pipeline import CertifyRequest, EstimationPipeline  # noqa: E402
 from shape_estimator.shape_star import DUAL_START_RULES, WARM_START_RATIO  # noqa: E402
 from shape_estimator.synth import StreamConfig, generate_stream  # noqa: E402
@@ -323,11 +321,7 @@ def main(argv=None) -> int:
               'least once and never longer than 1 s without; certs certified: share of the\n'
               'certificates tried that certified.')
     report = {
-        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source': source_state(),
-        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
-        'load_average': {'before': list(load_before), 'after': list(os.getloadavg())},
-        'wall_s': time.perf_counter() - started, 'quick': args.quick, 'seed': args.seed,
+        **run_record(started, load_before), 'quick': args.quick, 'seed': args.seed,
         'frames_per_stream': frames, 'budgets': budgets, 'rules': rules, 'warm_start_ratio': WARM_START_RATIO,
         'streams': [info for info, _ in streams], 'stream_options': STREAM_OPTIONS,
         'pipeline': {k: v for k, v in vars(config).items() if k != 'intrinsics'},

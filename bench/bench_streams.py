@@ -58,7 +58,6 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as the Makefile's RUN_ENV (before numpy)
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, replace  # noqa: E402
@@ -69,10 +68,9 @@ import numpy as np  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.bench_node_rate import source_state  # noqa: E402
 from bench.bench_vs_pnp import (parse_list, shipped_models, shipped_node_parameters,  # noqa: E402
                                 shipped_pipeline_config, write_results)
-from bench.common import RESULTS_DIR, format_table, machine_info  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, run_record  # noqa: E402
 from shape_estimator.detections import Detection, Frame  # noqa: E402
 from shape_estimator.evaluation import CATASTROPHIC_DEG, shape_error  # noqa: E402
 from shape_estimator.pipeline import EstimationPipeline  # noqa: E402
@@ -621,11 +619,7 @@ def main(argv=None) -> int:
         for message, count in sorted(errors.items(), key=lambda item: -item[1]):
             print(f'  {count:5d}  {message}')
     report = {
-        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source': source_state(),
-        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
-        'load_average': {'before': list(load_before), 'after': list(load_after)},
-        'wall_s': time.perf_counter() - started, 'quick': args.quick, 'streams_per_rate': streams,
+        **run_record(started, load_before, load_after), 'quick': args.quick, 'streams_per_rate': streams,
         'duration_s': duration, 'seed': args.seed, 'rates': rates,
         'seeds': 'stream j of setting S at rate r: generate_stream(seed = SeedSequence([seed, code(S), round(1000 r), '
                  'j]).generate_state(1)[0] & 0x7fffffff)',
@@ -695,11 +689,7 @@ def main_node(args, settings, rates, streams: int, duration: float, path: Path) 
     print('\nTargets:')
     print('\n'.join(check_node_targets(results)))
     report = {
-        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source': source_state(),
-        'machine': {**machine_info(), 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
-        'load_average': {'before': list(load_before), 'after': list(load_after)},
-        'wall_s': time.perf_counter() - started, 'quick': args.quick, 'streams_per_rate': streams,
+        **run_record(started, load_before, load_after), 'quick': args.quick, 'streams_per_rate': streams,
         'duration_s': duration, 'seed': args.seed, 'rates': rates, 'mode': 'node',
         'node': {'command': 'python -m shape_estimator.node --params-file config/params.yaml + overrides',
                  'overrides': overrides, 'ignored_parameters': ignored},

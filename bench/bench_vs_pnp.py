@@ -56,7 +56,6 @@ import os
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')   # as the Makefile's RUN_ENV (before numpy)
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import functools  # noqa: E402
 import math  # noqa: E402
 import re  # noqa: E402
@@ -73,8 +72,7 @@ import yaml  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.bench_node_rate import source_state  # noqa: E402
-from bench.common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from bench.common import RESULTS_DIR, run_record, write_json  # noqa: E402
 from msg_adapters.estimates import OK, WARN, level_of  # noqa: E402
 from shape_estimator.camera import Intrinsics  # noqa: E402
 from shape_estimator.detections import Detection  # noqa: E402
@@ -644,12 +642,7 @@ def main(argv=None) -> int:
     print(format_targets(results, overall_split))
 
     report = {
-        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source': source_state(),
-        'machine': {**machine_info(), 'opencv': cv2.__version__, 'opencv_threads': cv2.getNumThreads(),
-                    'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
-        'load_average': {'before': list(load_before), 'after': list(load_after)},
-        'wall_s': time.perf_counter() - started,
+        **run_record(started, load_before, load_after, opencv=cv2.__version__, opencv_threads=cv2.getNumThreads()),
         'quick': args.quick, 'views_per_rate': views, 'seed': args.seed, 'rates': rates,
         'seeds': 'view v of setting S at rate r: numpy SeedSequence([seed, code(S), round(1000 r), v]) '
                  '-> default_rng for the scene (depth and noise first, then generate_scene), '

@@ -7,11 +7,13 @@ so that ``bench.common`` and ``shape_estimator`` are importable.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import gc
 import json
 import os
 import platform
 import statistics
+import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +56,34 @@ def sec71_problem(num_shapes: int, rng: np.random.Generator, num_keypoints: int 
     keypoints = (shape @ (projection @ rotation).T + np.asarray(translation, float)
                  + noise_sigma * rng.normal(size=(num_keypoints, 2)))
     return SyntheticProblem(keypoints, basis, coefficients, rotation, np.asarray(translation, float))
+
+
+def source_state() -> dict:
+    """The commit and the uncommitted changes of the source tree the node runs from (the solver
+    may be work in progress)."""
+    def git(*args):
+        try:
+            return subprocess.run(['git', *args], cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                                  text=True, timeout=10).stdout.rstrip('\n')
+        except (OSError, subprocess.SubprocessError):
+            return None
+    status = git('status', '--porcelain', '--', 'shape_estimator', 'msg_adapters', 'config')
+    return {'commit': git('rev-parse', 'HEAD'),
+            'uncommitted': [line[3:] for line in status.splitlines() if line.strip()] if status else []}
+
+
+def run_record(started: float, load_before, load_after=None, **machine) -> dict:
+    """The fields a bench's JSON opens with: the date, the source tree, the machine (with the
+    ``machine`` extras and OPENBLAS_NUM_THREADS), the load average before the run and after it
+    (``load_after``, else now) and the wall time since ``started`` (time.perf_counter())."""
+    return {
+        'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
+        'source': source_state(),
+        'machine': {**machine_info(), **machine, 'openblas_num_threads': os.environ.get('OPENBLAS_NUM_THREADS')},
+        'load_average': {'before': list(load_before),
+                         'after': list(os.getloadavg() if load_after is None else load_after)},
+        'wall_s': time.perf_counter() - started,
+    }
 
 
 @contextlib.contextmanager
