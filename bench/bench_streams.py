@@ -353,20 +353,14 @@ def draw_stream(model, setting: str, rate: float, index: int, seed: int, duratio
     return generate_stream(model, config, int(sequence.generate_state(1)[0] & 0x7FFFFFFF))
 
 
-def tracker_config(stream, ground: bool) -> TrackerConfig:
-    """The tracker's settings: the defaults, with ``ground`` the road as the camera mount gives
-    it (StreamConfig.ground: camera height and pitch, the default sigmas)."""
-    return TrackerConfig(ground=stream.config.ground() if ground else None)
-
-
 def run_setting(setting, rates, streams: int, duration_s: float, seed: int, model, pipeline, category,
-                hint: bool = True, ground: bool = False) -> dict:
+                hint: bool = True) -> dict:
     by_rate = {}
     for rate in rates:
         runs = []
         for index in range(streams):
             stream = draw_stream(model, setting, rate, index, seed, duration_s)
-            trackers = Trackers({category: model}, pipeline.config.intrinsics, tracker_config(stream, ground))
+            trackers = Trackers({category: model}, pipeline.config.intrinsics, TrackerConfig())
             records, frames = run_stream(stream, InProcess(pipeline, trackers, hint=hint), category)
             runs.append({'records': records, 'frames': frames, 'overlapping': overlapping_cars(stream),
                          'rate_hz': stream.config.rate_hz, 'duration_s': len(stream.frames) / stream.config.rate_hz,
@@ -557,9 +551,6 @@ def main(argv=None) -> int:
     parser.add_argument('--quick', action='store_true',
                         help=f'{QUICK_STREAMS} stream of {QUICK_DURATION_S:g} s per setting and rate, '
                              'streams_quick.json')
-    parser.add_argument('--ground', action='store_true',
-                        help='also with the road known (the camera height and pitch given to the tracker): '
-                             'rows "(road known)"; with --node, only so')
     parser.add_argument('--json', default=None,
                         help='output path (default bench/results/streams[_node][_quick].json)')
     parser.add_argument('--node', action='store_true',
@@ -600,9 +591,6 @@ def main(argv=None) -> int:
     results = {}
     for setting in settings:
         results[setting] = run_setting(setting, rates, streams, duration, args.seed, model, pipeline, category)
-        if args.ground:
-            results[f'{setting} (road known)'] = run_setting(setting, rates, streams, duration, args.seed, model,
-                                                             pipeline, category, ground=True)
         if setting == BASELINE_SETTING and not args.no_baseline:
             results[f'{setting} (no hint)'] = run_setting(setting, rates, streams, duration, args.seed, model,
                                                           pipeline, category, hint=False)

@@ -24,7 +24,6 @@ import cv2
 import numpy as np
 
 from .problem import ProblemError
-from .rotations import exp_so3
 
 # solvePnP's iterative (Levenberg-Marquardt) refinement needs at least this many points.
 MIN_POINTS_FOR_PERSPECTIVE = 4
@@ -66,58 +65,6 @@ class Intrinsics:
         with np.errstate(divide='ignore', invalid='ignore'):
             return np.column_stack([self.fx * points[:, 0] / points[:, 2] + self.cx,
                                     self.fy * points[:, 1] / points[:, 2] + self.cy])
-
-
-@dataclass(frozen=True)
-class GroundPlane:
-    """The ground the objects stand on, in the camera optical frame: the points X with
-    n . X = -camera_height_m, ``normal`` n the ground's up direction (unit), ``camera_height_m``
-    the camera centre's height above it. An object of a category whose model frame has its
-    origin on the ground and z up (REP-103, as the shipped car and human) then has its origin
-    p on the plane, n . p = -h, and its up axis R e_z = n. ``height_sigma_m`` and
-    ``tilt_sigma_deg``: how well that holds (the mount's calibration, the road's camber and
-    grade changes): the standard deviations of n . p + h and of the angle between R e_z and n
-    that the track fusion assumes (tracking.ground_model).
-
-    From a tf transform camera_optical <- base_link (base_link on the ground, z up): the normal
-    is that rotation applied to (0, 0, 1) and the height the camera origin's z in base_link;
-    :meth:`from_mount` takes the pitch and roll instead."""
-
-    normal: tuple
-    camera_height_m: float
-    height_sigma_m: float = 0.1
-    tilt_sigma_deg: float = 2.0
-
-    def __post_init__(self):
-        normal = np.asarray(self.normal, dtype=float).reshape(-1)
-        if normal.shape != (3,) or not np.all(np.isfinite(normal)) or np.linalg.norm(normal) < 1e-9:
-            raise ProblemError('ground normal', f'must be 3 finite numbers, not all 0, got {self.normal!r}')
-        object.__setattr__(self, 'normal', tuple(float(value) for value in normal / np.linalg.norm(normal)))
-        for name in ('camera_height_m', 'height_sigma_m', 'tilt_sigma_deg'):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float, np.floating, np.integer)) or not np.isfinite(value):
-                raise ProblemError(name, f'must be a finite number, got {value!r}')
-            object.__setattr__(self, name, float(value))
-        if not self.camera_height_m > 0:
-            raise ProblemError('camera_height_m', f'must be > 0 (the camera above the ground), got {self.camera_height_m}')
-        for name in ('height_sigma_m', 'tilt_sigma_deg'):
-            if not getattr(self, name) > 0:
-                raise ProblemError(name, f'must be > 0, got {getattr(self, name)}')
-
-    @classmethod
-    def from_mount(cls, camera_height_m: float, pitch_deg: float = 0.0, roll_deg: float = 0.0,
-                   height_sigma_m: float = 0.1, tilt_sigma_deg: float = 2.0) -> 'GroundPlane':
-        """The ground of a camera ``camera_height_m`` above it, its optical axis pitched down
-        by ``pitch_deg`` from the horizontal and rolled by ``roll_deg`` about the optical axis
-        (both 0: the ground's up is the image's up, n = (0, -1, 0)): n = Rz(roll) Rx(pitch)
-        (0, -1, 0), the rotations about the camera's own axes."""
-        up = exp_so3([0.0, 0.0, np.radians(float(roll_deg))]) @ exp_so3([np.radians(float(pitch_deg)), 0.0, 0.0]) \
-            @ np.array([0.0, -1.0, 0.0])
-        return cls(tuple(up), camera_height_m, height_sigma_m, tilt_sigma_deg)
-
-    @property
-    def up(self) -> np.ndarray:
-        return np.array(self.normal)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .camera import GroundPlane, Intrinsics
+from .camera import Intrinsics
 from .models import BasisModel
 from .problem import ProblemError, minimum_visible_keypoints, validate_basis
 from .rotations import exp_so3, random_rotation
@@ -457,11 +457,6 @@ class StreamConfig:
     def camera_position(self) -> np.ndarray:
         """The camera's position in the world frame."""
         return np.array([0.0, 0.0, self.camera_height_m])
-
-    def ground(self, height_sigma_m: float = 0.1, tilt_sigma_deg: float = 2.0) -> GroundPlane:
-        """The road in the camera frame, as a node would be told it (camera.GroundPlane)."""
-        return GroundPlane.from_mount(self.camera_height_m, self.camera_pitch_deg, self.camera_roll_deg,
-                                      height_sigma_m, tilt_sigma_deg)
 
     def to_dict(self) -> dict:
         return asdict(self)

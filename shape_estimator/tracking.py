@@ -119,7 +119,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.special import ndtr, ndtri
 from scipy.spatial.transform import Rotation
 
-from .camera import GroundPlane, Intrinsics
+from .camera import Intrinsics
 from .perspective import MIN_DEPTH_FRACTION, Hypothesis, ImageModel, metric_shape, perspective_residuals
 from .problem import ProblemError, validate_basis
 from .rotations import exp_so3, rotation_angle_deg
@@ -150,9 +150,6 @@ RIDGE = 1e-10
 FUSION_ROUNDS = 4
 RELINEARIZE_TOLERANCE = 1e-3
 RELINEARIZE_BUDGET = 40
-# Gauss-Newton steps of a frame's pose when the fusion re-linearizes it with the ground prior
-# (the first time, its pose moves from the frame's own estimate toward the plane).
-GROUND_POSE_STEPS = 3
 POSTERIOR_CHAINS = 128
 POSTERIOR_SWEEPS = 8          # from the mode: 3 burn-in sweeps, 5 averaged
 POSTERIOR_BURN_IN = 3
@@ -185,8 +182,6 @@ class TrackerConfig:
     fused_estimate: str = 'mean'      # the fused shape: 'mean' of the track's posterior, or its 'mode'
     fusion_period_s: float = 0.2      # the fused shape is re-estimated at most this often (stream time);
                                       # the frames between enter it at the next (0: every frame)
-    ground: GroundPlane | None = None  # the ground in the camera frame: a prior on the fused frames' poses
-    ground_categories: tuple | None = None  # the categories standing on it (None: all)
 
     def validate(self) -> 'TrackerConfig':
         for name in ('confirm_hits', 'confirm_window', 'max_misses', 'min_keypoints', 'velocity_poses',
@@ -211,12 +206,6 @@ class TrackerConfig:
             raise ProblemError('velocity_min_span_s', f'must be >= 0, got {self.velocity_min_span_s!r}')
         if not (np.isfinite(self.fusion_period_s) and self.fusion_period_s >= 0):
             raise ProblemError('fusion_period_s', f'must be >= 0, got {self.fusion_period_s!r}')
-        if self.ground is not None and not isinstance(self.ground, GroundPlane):
-            raise ProblemError('ground', f'must be a camera.GroundPlane or None, got {self.ground!r}')
-        if self.ground_categories is not None and (isinstance(self.ground_categories, str) or not all(
-                isinstance(category, str) for category in self.ground_categories)):
-            raise ProblemError('ground_categories', f'must be a tuple of category names or None, '
-                               f'got {self.ground_categories!r}')
         if self.fused_estimate not in ('mean', 'mode'):
             raise ProblemError('fused_estimate', f"must be 'mean' or 'mode', got {self.fused_estimate!r}")
         return self
@@ -243,7 +232,6 @@ class FusionTerm:
     weights: np.ndarray | None = None
     rotation: np.ndarray | None = None
     position: np.ndarray | None = None
-    ground: bool = False          # the model includes the ground prior (ground_model)
 
     @property
     def has_data(self) -> bool:
@@ -468,36 +456,6 @@ def _frames_model(rotations, positions, coefficients, basis, keypoints, weights,
     return objective, gram, gradient
 
 
-def ground_model(rotations, positions, ground: GroundPlane, noise_sq: float):
-    """The ground prior on F poses (rotations (F, 3, 3), positions (F, 3)) in the units of a
-    frame's data term: noise_sq ((n . p + h)^2 / sigma_h^2 + |R e_z - n|^2 / sigma_t^2), the
-    object's origin on the plane and its up axis along the ground's (camera.GroundPlane;
-    |R e_z - n|^2 = 2 - 2 cos(tilt), the squared tilt for small tilts), so that the posterior
-    exp(-(data term) / (2 noise_sq)) carries the Gaussian prior of the stated sigmas. Returns
-    (objective (F,), J^T J (F, 6, 6), J^T r (F, 6)) in the pose perturbation (omega, p) of
-    :func:`_frames_model` (R <- exp([omega]_x) R: d(R e_z) = -[R e_z]_x omega)."""
-    up = ground.up
-    tilt_sigma = np.radians(ground.tilt_sigma_deg)
-    tilt_scale = 1.0 / tilt_sigma
-    # The height's sigma grows with the distance along the ground: a tilt of the plane by
-    # delta moves its height under the object by |P p| delta (P: the projector onto the plane).
-    along = positions - np.outer(positions @ up, up)
-    height_scale = 1.0 / np.sqrt(ground.height_sigma_m ** 2 + tilt_sigma ** 2 * np.sum(along * along, axis=1))
-    axes = rotations[:, :, 2]                                                 # R e_z (F, 3)
-    F = len(axes)
-    residuals = np.concatenate([((positions @ up + ground.camera_height_m) * height_scale)[:, None],
-                                (axes - up) * tilt_scale], axis=1)            # (F, 4)
-    jacobian = np.zeros((F, 4, 6))
-    jacobian[:, 0, 3:] = up * height_scale[:, None]
-    jacobian[:, 1:, :3] = -np.stack([[np.zeros(F), -axes[:, 2], axes[:, 1]],
-                                     [axes[:, 2], np.zeros(F), -axes[:, 0]],
-                                     [-axes[:, 1], axes[:, 0], np.zeros(F)]]).transpose(2, 0, 1) * tilt_scale
-    objective = noise_sq * np.sum(residuals * residuals, axis=1)
-    gram = noise_sq * np.transpose(jacobian, (0, 2, 1)) @ jacobian
-    gradient = noise_sq * np.einsum('fri,fr->fi', jacobian, residuals)
-    return objective, gram, gradient
-
-
 def _gathered(basis, keypoints, weights):
     """The used points of F frames (keypoints (F, N, 2), weights (F, N)), padded to the most
     any frame uses (weight 0): (keypoints (F, M, 2), weights (F, M), basis (F, M, K, 3))."""
@@ -566,49 +524,30 @@ def _models_sum(information, linearized, forgetting, prior, mean):
     return quadratic, -prior * mean + forgetting @ linearized
 
 
-def relinearize(terms, coefficients, basis, image: ImageModel, ground: GroundPlane | None = None,
-                noise_sq: float = float('nan'), pose_steps: int = 1) -> list:
-    """The terms (with data) re-linearized at ``coefficients``: each frame's pose moved by up
-    to ``pose_steps`` Gauss-Newton steps of its data term at that shape (each kept where it
-    lowers the frame's cost), its Schur-complement model (information, gradient) taken there
-    and its residual_sq the frame's data term there (so that the noise level pooled over the
-    track, whose redundancy counts one shape, is that of the residuals of one shape). With
-    ``ground`` (and the pixel noise variance ``noise_sq`` that weighs it) the data term
-    includes the ground prior on the pose (:func:`ground_model`; residual_sq stays the
-    pixels'): the pose then has fewer free directions, and the model more information on the
-    shape."""
+def relinearize(terms, coefficients, basis, image: ImageModel) -> list:
+    """The terms (with data) re-linearized at ``coefficients``: each frame's pose moved by the
+    Gauss-Newton step of its data term at that shape (kept where the step does not lower the
+    frame's cost), its Schur-complement model (information, gradient) taken there and its
+    residual_sq the frame's data term there (so that the noise level pooled over the track,
+    whose redundancy counts one shape, is that of the residuals of one shape)."""
     terms = list(terms)
     if not terms:
         return []
     c = np.asarray(coefficients, dtype=float)
     keypoints, weights, frame_basis = _gathered(basis, [t.keypoints for t in terms], [t.weights for t in terms])
-    with_ground = ground is not None and not image.weak and np.isfinite(noise_sq) and noise_sq > 0
-
-    def model(rotations, positions):
-        pixels, gram, gradient = _frames_model(rotations, positions, c, frame_basis, keypoints, weights, image)
-        if not with_ground:
-            return pixels, pixels, gram, gradient
-        prior, prior_gram, prior_gradient = ground_model(rotations, positions, ground, noise_sq)
-        gram[:, :6, :6] += prior_gram
-        gradient[:, :6] += prior_gradient
-        return pixels + prior, pixels, gram, gradient
-
     rotations = np.array([t.rotation for t in terms], dtype=float)
     positions = np.array([t.position for t in terms], dtype=float)
-    objective, pixels, gram, gradient = model(rotations, positions)
-    for _ in range(max(int(pose_steps), 1)):
-        step = -_pose_solve(gram[:, :6, :6], gradient[:, :6, None])[..., 0]   # the pose at this shape
-        moved_rotations = Rotation.from_rotvec(step[:, :3]).as_matrix() @ rotations
-        moved_positions = positions + step[:, 3:]
-        moved = model(moved_rotations, moved_positions)
-        better = moved[0] <= objective
-        if not np.any(better):
-            break
-        objective, pixels = np.where(better, moved[0], objective), np.where(better, moved[1], pixels)
-        rotations = np.where(better[:, None, None], moved_rotations, rotations)
-        positions = np.where(better[:, None], moved_positions, positions)
-        gram = np.where(better[:, None, None], moved[2], gram)
-        gradient = np.where(better[:, None], moved[3], gradient)
+    objective, gram, gradient = _frames_model(rotations, positions, c, frame_basis, keypoints, weights, image)
+    step = -_pose_solve(gram[:, :6, :6], gradient[:, :6, None])[..., 0]   # the pose at this shape
+    moved_rotations = Rotation.from_rotvec(step[:, :3]).as_matrix() @ rotations
+    moved_positions = positions + step[:, 3:]
+    moved = _frames_model(moved_rotations, moved_positions, c, frame_basis, keypoints, weights, image)
+    better = moved[0] <= objective
+    objective = np.where(better, moved[0], objective)
+    rotations = np.where(better[:, None, None], moved_rotations, rotations)
+    positions = np.where(better[:, None], moved_positions, positions)
+    gram = np.where(better[:, None, None], moved[1], gram)
+    gradient = np.where(better[:, None], moved[2], gradient)
     information, shape_gradient = _schur(gram, gradient)[:2]
     out = []
     for i, term in enumerate(terms):
@@ -616,15 +555,15 @@ def relinearize(terms, coefficients, basis, image: ImageModel, ground: GroundPla
             out.append(term)
             continue
         out.append(replace(term, coefficients=c.copy(), information=information[i], gradient=shape_gradient[i],
-                           rotation=rotations[i], position=positions[i], ground=with_ground,
-                           residual_sq=float(pixels[i]) if np.isfinite(pixels[i]) else term.residual_sq))
+                           rotation=rotations[i], position=positions[i],
+                           residual_sq=float(objective[i]) if np.isfinite(objective[i]) else term.residual_sq))
     return out
 
 
 def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: float = np.inf, start=None,
                  shape_prior: float | None = None, estimator: str = 'mean', rounds: int = FUSION_ROUNDS,
                  budget: int | None = None, tolerance: float = RELINEARIZE_TOLERANCE, seed: int = 0,
-                 chains=None, ground: GroundPlane | None = None) -> FusionResult | None:
+                 chains=None) -> FusionResult | None:
     """The track's shape from its frames (see the module docstring), None without terms.
 
     The joint objective sum_f w_f D_f(pose_f, c) + lambda |c - 1/K|^2 over the frames' poses
@@ -637,11 +576,7 @@ def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: flo
     the posterior exp(-(model at the mode) / (2 sigma^2)) on the simplex
     (:func:`simplex_posterior_mean`, sigma^2 pooled over the frames), its chains continued from
     ``chains`` (a previous result's, e.g. before the newest frame: fewer sweeps) or started at
-    the mode. With ``ground`` (perspective only) each frame's data term includes the ground
-    prior on its pose (:func:`ground_model`, weighed by the noise variance pooled over the
-    terms as they come): a term with data whose model does not include it yet is
-    re-linearized first, with up to GROUND_POSE_STEPS pose steps (its pose moves toward the
-    plane)."""
+    the mode."""
     terms = list(terms)
     if not terms:
         return None
@@ -655,24 +590,17 @@ def joint_fusion(terms, basis, image: ImageModel | None = None, half_life_s: flo
     forgetting = _forgetting(terms, half_life_s)
     information, at, linearized = _term_models(terms)
     has_data = np.array([term.has_data for term in terms])
-    ground_noise_sq = pooled_noise_sq(terms, K)
-    if ground is None or image.weak or not (np.isfinite(ground_noise_sq) and ground_noise_sq > 0):
-        ground = None
     quadratic, linear = _models_sum(information, linearized, forgetting, prior, mean)
     c = simplex_qp(quadratic, linear, start=start)
     count = 0
     left = len(terms) if budget is None else int(budget)
     for _ in range(rounds):
         distance = np.where(has_data, np.max(np.abs(at - c), axis=1), 0.0)
-        if ground is not None:        # a model without the ground prior first
-            distance = np.where(has_data & ~np.array([term.ground for term in terms]), np.inf, distance)
         stale = np.flatnonzero(distance > tolerance)
         if stale.size == 0 or left <= 0:
             break
         stale = stale[np.argsort(-distance[stale], kind='stable')][:left]
-        steps = GROUND_POSE_STEPS if ground is not None else 1
-        for i, term in zip(stale, relinearize([terms[i] for i in stale], c, basis, image, ground, ground_noise_sq,
-                                              steps)):
+        for i, term in zip(stale, relinearize([terms[i] for i in stale], c, basis, image)):
             terms[i] = term
             information[i], at[i] = term.information, term.coefficients
             linearized[i] = term.gradient - term.information @ term.coefficients
@@ -912,7 +840,7 @@ class Track:
         result = joint_fusion(self.terms, self._tracker.basis, self._tracker.image, config.fusion_half_life_s,
                               start=self._fused_mode, shape_prior=config.shape_prior,
                               estimator=config.fused_estimate, budget=RELINEARIZE_BUDGET,
-                              chains=self._fused_chains, ground=self._tracker.ground)
+                              chains=self._fused_chains)
         if result is not None:
             self._fused, self._fused_mode, self._fused_chains = result.coefficients, result.mode, result.chains
             self.terms = deque(result.terms, maxlen=self.terms.maxlen)
@@ -1032,9 +960,6 @@ class Tracker:
         self.basis = validate_basis(getattr(basis, 'shapes', basis))
         self.num_shapes, self.num_keypoints = self.basis.shape[:2]
         self.config = (config or TrackerConfig()).validate()
-        categories = self.config.ground_categories
-        # The ground prior on the fused poses, for a category standing on it.
-        self.ground = self.config.ground if categories is None or self.category in categories else None
         self.intrinsics = intrinsics
         self._ids = ids if ids is not None else itertools.count()
         self.tracks = []                      # alive tracks, in creation order
