@@ -76,10 +76,15 @@ FUSION_OVERDUE_PERIODS = 3  # while frames are solved, a track fuses only this m
 # Once finalized, the lifecycle entry point waits this long before it exits, so that DDS
 # delivers the answer of the shutdown transition (and its transition event).
 FINALIZED_LINGER_S = 0.25
-# A latched CameraInfo (reliable, transient local) is received by a second subscription; the
-# sensor-data one matches best-effort and reliable volatile publishers.
+# CameraInfo: the sensor-data subscription matches every publisher (best effort or reliable,
+# volatile or transient local) but receives no sample published before it matched. A latched
+# publisher (reliable, transient local: a CameraInfo published once) therefore gets a second
+# subscription of its own QoS, made once such a publisher is seen on the graph (checked every
+# CAMERA_INFO_DISCOVERY_S): made from the start, it was incompatible with the usual best-effort
+# or volatile camera driver, and both sides logged an incompatible-QoS warning.
 CAMERA_INFO_LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CAMERA_INFO_DISCOVERY_S = 0.2
 LEVEL_NAMES = {estimate_messages.OK: 'ok', estimate_messages.WARN: 'warn', estimate_messages.ERROR: 'error'}
 # What a bad parameter or model file raises (ModelError and ResourceError included), and
 # solver processes that cannot start (OSError).
@@ -347,10 +352,10 @@ class EstimatorCore:
         self._subscription = self._own(self.node.destroy_subscription, self.node.create_subscription(
             message_class, 'keypoints', self._on_keypoints, input_qos))
         if self._use_camera_info:
-            self._camera_subscriptions = [
-                self._own(self.node.destroy_subscription,
-                          self.node.create_subscription(CameraInfo, 'camera_info', self._on_camera_info, qos))
-                for qos in (qos_profile_sensor_data, CAMERA_INFO_LATCHED_QOS)]
+            self._camera_subscriptions = [self._own(self.node.destroy_subscription, self.node.create_subscription(
+                CameraInfo, 'camera_info', self._on_camera_info, qos_profile_sensor_data))]
+            self._camera_discovery = self._own(self.node.destroy_timer, self.node.create_timer(
+                CAMERA_INFO_DISCOVERY_S, self._subscribe_latched_camera_info))
         self._timer = self._own(self.node.destroy_timer,
                                 self.node.create_timer(values['diagnostics_period_s'], self._publish_health))
         # SIGINT/SIGTERM shut the context down: stop publishing and solving at once.
@@ -365,6 +370,23 @@ class EstimatorCore:
             f'categories {", ".join(values["categories"])}, {intrinsics}'
             + (', solver processes ready' if self._pool is not None else '')
             + ('; inactive until activated' if self.managed else ''))
+
+    def _subscribe_latched_camera_info(self) -> None:
+        """Add the transient-local CameraInfo subscription once a latched publisher is on the
+        graph (see CAMERA_INFO_LATCHED_QOS); then stop looking."""
+        topic = self._camera_subscriptions[0].topic_name
+        latched = [info for info in self.node.get_publishers_info_by_topic(topic)
+                   if info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                   and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE]
+        if not latched:
+            return
+        with self._publish_lock:             # not while release() destroys what this node made
+            if self._stop.is_set():
+                return
+            self._camera_discovery.cancel()
+            self._camera_subscriptions.append(self._own(self.node.destroy_subscription, self.node.create_subscription(
+                CameraInfo, 'camera_info', self._on_camera_info, CAMERA_INFO_LATCHED_QOS)))
+        self._logger.info(f'{topic} has a latched publisher ({latched[0].node_name}): subscribed transient-local too')
 
     def _own(self, destroy, entity):
         self._entities.append((destroy, entity))

@@ -126,6 +126,9 @@ def test_frame_id_comes_from_the_latched_camera_info(peer, toy_file):
         estimator.camera_info.publish(camera_info_from_intrinsics(config.intrinsics, 1280, 720, 'camera_2'))
         assert wait_until(lambda: estimator.send(polygon_stamped_from_frame(Frame(7, '', [detection])))[1]
                           .header.frame_id == 'camera_2', TIMEOUT_S, 0.2)
+        # The latched publisher was seen and got its own subscription (which the best-effort
+        # publisher, beside it, does not match: an incompatible QoS is logged in this mixed case).
+        assert 'has a latched publisher' in estimator.process.log()
     finally:
         estimator.process.close()
         peer.node.destroy_publisher(latched)
@@ -156,6 +159,10 @@ def test_without_camera_info_no_pose_is_published_as_metric(peer, toy_file):
                                                                                  perspective.weights, 0)]))
         assert wait_until(lambda: status_values(estimator.send(message)[0].status[0]).get('metric') == 'true',
                           TIMEOUT_S, 0.2)
+        # A reliable volatile camera driver (this test's publisher) meets one compatible
+        # subscription: neither side logs an incompatible QoS, and no latched one is made.
+        log = estimator.process.log()
+        assert 'incompatible QoS' not in log and 'has a latched publisher' not in log, log
     finally:
         estimator.process.close()
 
