@@ -211,34 +211,45 @@ def image_jacobian(rotation, position, coefficients, basis, image: ImageModel, w
     """(2 n, 6 [+ K]) Jacobian of the pixels pi(R S_i(c) + p) of the n points of ``basis``
     (K, n, 3) in (omega, p[, c]), R <- exp([omega]_x) R: d X / d omega = -[R S_i]_x,
     d X / d p = I, d X / d c_k = R B_ki, through d pi / d X (and, under weak perspective, the
-    shared depth p_z).
+    shared depth p_z); see :func:`projection_jacobian`."""
+    rotation = np.asarray(rotation, dtype=float)
+    basis = np.asarray(basis, dtype=float)
+    K, n = basis.shape[:2]
+    RS = (np.asarray(coefficients, dtype=float) @ basis.reshape(K, 3 * n)).reshape(n, 3) @ rotation.T
+    X = RS + position
+    inv_z = 1.0 / (np.full(n, float(position[2])) if image.weak else X[:, 2])
+    RB = (basis.reshape(K * n, 3) @ rotation.T).reshape(K, n, 3).transpose(1, 0, 2) if with_shape else None
+    return projection_jacobian(RS, X, inv_z, RB, image).reshape(2 * n, -1)
+
+
+def projection_jacobian(RS, X, inv_z, RB, image: ImageModel) -> np.ndarray:
+    """(..., n, 2, 6 [+ K]) the rows of :func:`image_jacobian` for points batched over any
+    leading dimensions (one frame in refine, F frames in the track fusion): RS (..., n, 3) the
+    rotated shape points R S_i, X (..., n, 3) the camera points, inv_z (..., n) 1 / depth (the
+    point's, or under weak perspective the shared p_z), RB (..., n, K, 3) the rotated basis
+    points R B_ki (None: no shape columns).
 
     Written out per row (the inner loop of :func:`refine`, where numpy's per-call overhead on
     arrays of about 20 points is most of the cost): the rows of d pi / d X are
     a_u = (fx / Z, 0, -fx X / Z^2) and a_v = (0, fy / Z, -fy Y / Z^2), and a^T (-[v]_x) = (v x a)^T."""
     fx, fy = image.intrinsics.fx, image.intrinsics.fy
-    rotation = np.asarray(rotation, dtype=float)
-    basis = np.asarray(basis, dtype=float)
-    K, n = basis.shape[:2]
-    flat = basis.reshape(K, 3 * n)
-    RS = (np.asarray(coefficients, dtype=float) @ flat).reshape(n, 3) @ rotation.T
-    X = RS + position
-    inv_z = 1.0 / (np.full(n, float(position[2])) if image.weak else X[:, 2])
     alpha, gamma = fx * inv_z, fy * inv_z                  # d u / d X_x, d v / d X_y
-    beta, delta = -alpha * X[:, 0] * inv_z, -gamma * X[:, 1] * inv_z   # d / d Z (pinhole: X_z; weak: p_z)
+    beta, delta = -alpha * X[..., 0] * inv_z, -gamma * X[..., 1] * inv_z   # d / d Z (pinhole: X_z; weak: p_z)
     # The depth enters the rotation and shape columns only through a pinhole's X_z.
-    beta_x, delta_x = (np.zeros(n), np.zeros(n)) if image.weak else (beta, delta)
-    jac = np.empty((n, 2, 6 + (K if with_shape else 0)))
-    v0, v1, v2 = RS[:, 0], RS[:, 1], RS[:, 2]
-    jac[:, 0, 0], jac[:, 0, 1], jac[:, 0, 2] = v1 * beta_x, v2 * alpha - v0 * beta_x, -v1 * alpha
-    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = v1 * delta_x - v2 * gamma, -v0 * delta_x, v0 * gamma
-    jac[:, 0, 3], jac[:, 0, 4], jac[:, 0, 5] = alpha, 0.0, beta
-    jac[:, 1, 3], jac[:, 1, 4], jac[:, 1, 5] = 0.0, gamma, delta
-    if with_shape:
-        RB = (basis.reshape(K * n, 3) @ rotation.T).reshape(K, n, 3)
-        jac[:, 0, 6:] = (RB[:, :, 0] * alpha + RB[:, :, 2] * beta_x).T
-        jac[:, 1, 6:] = (RB[:, :, 1] * gamma + RB[:, :, 2] * delta_x).T
-    return jac.reshape(2 * n, -1)
+    if image.weak:
+        beta_x = delta_x = np.zeros(inv_z.shape)
+    else:
+        beta_x, delta_x = beta, delta
+    jac = np.empty(inv_z.shape + (2, 6 + (0 if RB is None else RB.shape[-2])))
+    v0, v1, v2 = RS[..., 0], RS[..., 1], RS[..., 2]
+    jac[..., 0, 0], jac[..., 0, 1], jac[..., 0, 2] = v1 * beta_x, v2 * alpha - v0 * beta_x, -v1 * alpha
+    jac[..., 1, 0], jac[..., 1, 1], jac[..., 1, 2] = v1 * delta_x - v2 * gamma, -v0 * delta_x, v0 * gamma
+    jac[..., 0, 3], jac[..., 0, 4], jac[..., 0, 5] = alpha, 0.0, beta
+    jac[..., 1, 3], jac[..., 1, 4], jac[..., 1, 5] = 0.0, gamma, delta
+    if RB is not None:
+        jac[..., 0, 6:] = RB[..., 0] * alpha[..., None] + RB[..., 2] * beta_x[..., None]
+        jac[..., 1, 6:] = RB[..., 1] * gamma[..., None] + RB[..., 2] * delta_x[..., None]
+    return jac
 
 
 def shape_information(fit: PerspectiveFit, weights, basis, image: ImageModel) -> tuple[np.ndarray, np.ndarray]:

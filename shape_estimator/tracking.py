@@ -120,7 +120,8 @@ from scipy.special import ndtr, ndtri
 from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics
-from .perspective import MIN_DEPTH_FRACTION, Hypothesis, ImageModel, metric_shape, perspective_residuals
+from .perspective import (MIN_DEPTH_FRACTION, Hypothesis, ImageModel, metric_shape, perspective_residuals,
+                          projection_jacobian)
 from .problem import ProblemError, validate_basis
 from .rotations import exp_so3, rotation_angle_deg
 
@@ -414,8 +415,8 @@ def _frames_model(rotations, positions, coefficients, basis, keypoints, weights,
     (F, M, 2), weights (F, M) and ``basis`` (F, M, K, 3): each frame's M points, see
     :func:`_gathered`): each frame's data term D_f = sum_i w_fi |r_fi|^2 (inf when a
     used point is at or behind the camera plane) and, with_model, its Gauss-Newton blocks
-    J^T W J (F, 6 + K, 6 + K) and J^T W r (F, 6 + K) in (omega, p, c) as
-    perspective.image_jacobian (R <- exp([omega]_x) R)."""
+    J^T W J (F, 6 + K, 6 + K) and J^T W r (F, 6 + K) in (omega, p, c), the Jacobian
+    perspective.projection_jacobian's (R <- exp([omega]_x) R)."""
     fx, fy = image.intrinsics.fx, image.intrinsics.fy
     shape = np.einsum('k,fmkj->fmj', coefficients, basis)                    # (F, M, 3)
     RS = shape @ np.transpose(rotations, (0, 2, 1))                           # (F, M, 3)
@@ -435,20 +436,8 @@ def _frames_model(rotations, positions, coefficients, basis, keypoints, weights,
     if not with_model:
         return objective, None, None
     F, N = weights.shape
-    dpi = np.zeros((F, N, 2, 3))
-    dpi[:, :, 0, 0] = fx * inv_z
-    dpi[:, :, 1, 1] = fy * inv_z
-    dpi_dp = dpi.copy()
-    dpi_dp[:, :, 0, 2] = -fx * X[:, :, 0] * inv_z ** 2
-    dpi_dp[:, :, 1, 2] = -fy * X[:, :, 1] * inv_z ** 2
-    if not image.weak:
-        dpi = dpi_dp
-    skew = np.zeros((F, N, 3, 3))                                             # -[R S_i]_x
-    skew[..., 0, 1], skew[..., 0, 2] = RS[..., 2], -RS[..., 1]
-    skew[..., 1, 0], skew[..., 1, 2] = -RS[..., 2], RS[..., 0]
-    skew[..., 2, 0], skew[..., 2, 1] = RS[..., 1], -RS[..., 0]
-    RB = rotations[:, None] @ np.transpose(basis, (0, 1, 3, 2))             # (F, M, 3, K)
-    jacobian = np.concatenate([dpi @ skew, dpi_dp, dpi @ RB], axis=3)        # (F, N, 2, 6 + K)
+    RB = basis @ np.transpose(rotations, (0, 2, 1))[:, None]                  # (F, M, K, 3)
+    jacobian = projection_jacobian(RS, X, inv_z, RB, image)                   # (F, M, 2, 6 + K)
     root = np.sqrt(weights)[:, :, None, None]
     weighted = (jacobian * root).reshape(F, 2 * N, -1)
     gram = np.transpose(weighted, (0, 2, 1)) @ weighted
