@@ -87,14 +87,14 @@ from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from scipy.special import ndtr, ndtri  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from bench.common import RESULTS_DIR, format_table, run_record, write_json  # noqa: E402
 from shape_estimator.camera import Intrinsics  # noqa: E402
-from shape_estimator.perspective import ImageModel, image_jacobian  # noqa: E402
+from shape_estimator.perspective import ImageModel, coefficient_variance, image_jacobian  # noqa: E402
+from shape_estimator.tracking import gibbs_simplex_sweeps, sum_zero_basis  # noqa: E402
 
 TRAJECTORIES = ('pass', 'turn', 'stop_and_go', 'mixed')
 DEFAULT_TRAJECTORIES = ('pass', 'turn', 'stop_and_go')
@@ -112,18 +112,6 @@ TARGET = 0.5
 
 
 # ---------------------------------------------------------------------------- the bound
-def sum_zero_basis(num_shapes: int) -> np.ndarray:
-    """An orthonormal basis U (K x K-1) of {d : sum d = 0}."""
-    basis, _ = np.linalg.qr(np.eye(num_shapes)[:, :-1] - 1.0 / num_shapes)
-    return basis
-
-
-def coefficient_variance(num_shapes: int) -> float:
-    """sigma_c^2 = (K - 1) / (K^2 (K + 1)): the product's prior (CameraShapeSharp, tracking)."""
-    K = num_shapes
-    return (K - 1) / (K ** 2 * (K + 1.0))
-
-
 def nuisance_directions(variant: str, up=None) -> np.ndarray:
     """A (6 x m): the pose perturbations (omega, p) left free. 'free': all 6; 'height': the
     position moves only perpendicular to the road normal ``up`` (camera frame); 'plane': also
@@ -196,23 +184,6 @@ def expected_errors(information: np.ndarray, truth: np.ndarray, basis: np.ndarra
     return float(np.mean(unconstrained)), float(np.mean(simplex))
 
 
-def _truncated_normal(rng, low, high):
-    """A draw of N(0, 1) truncated to [low, high] per entry and that truncated normal's mean
-    (inverse CDF on the side of the interval nearer 0, so that tails stay exact)."""
-    flip = low > 0
-    a, b = np.where(flip, -high, low), np.where(flip, -low, high)          # a <= 0
-    lower, upper = ndtr(a), ndtr(b)
-    mass = upper - lower
-    u = lower + rng.random(a.shape) * mass
-    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-        draw = ndtri(np.maximum(u, 1e-300))
-        mean = (np.exp(-0.5 * a * a) - np.exp(-0.5 * np.minimum(b * b, 1e4))) / (np.sqrt(2 * np.pi) * mass)
-    ok = mass > 0
-    draw = np.where(ok, np.clip(draw, a, b), b)
-    mean = np.where(ok & np.isfinite(mean), np.clip(mean, a, b), b)
-    return np.where(flip, -draw, draw), np.where(flip, -mean, mean)
-
-
 def truncated_errors(data_information: np.ndarray, truth: np.ndarray, basis: np.ndarray, U: np.ndarray,
                      rng: np.random.Generator, count: int, chains: int = 32, sweeps: int = 12,
                      burn_in: int = 4) -> np.ndarray:
@@ -247,24 +218,9 @@ def truncated_posterior_means(data_information: np.ndarray, g: np.ndarray, U: np
     mapping = U @ np.linalg.inv(L).T                                        # c = centre + mapping x, x ~ N(mu, I)
     mu = np.linalg.solve(L, g.T).T                                          # (count, K-1): L^-1 g
     start = project_simplex(centre + mu @ mapping.T)                        # the Gaussian means, on the simplex
-    mu = np.repeat(mu, chains, axis=0)
-    x = (np.repeat(start, chains, axis=0) - centre) @ U @ L                 # L^T U^T (c - centre)
-    c = centre + x @ mapping.T
-    total = np.zeros_like(mu)
-    for sweep in range(sweeps):
-        for j in range(K - 1):
-            column = mapping[:, j]
-            rest = c - x[:, j, None] * column
-            up, down = column > 1e-15, column < -1e-15
-            low = (rest[:, up] * (-1.0 / column[up])).max(axis=1) if up.any() else np.full(len(c), -np.inf)
-            high = (rest[:, down] * (-1.0 / column[down])).min(axis=1) if down.any() else np.full(len(c), np.inf)
-            high = np.maximum(high, low)
-            draw, conditional = _truncated_normal(rng, low - mu[:, j], high - mu[:, j])
-            x[:, j] = np.clip(mu[:, j] + draw, low, high)
-            c = rest + x[:, j, None] * column
-            if sweep >= burn_in:
-                total[:, j] += mu[:, j] + conditional
-    mean_x = (total / (sweeps - burn_in)).reshape(count, chains, K - 1).mean(axis=1)
+    chain_means, _ = gibbs_simplex_sweeps(np.repeat(start, chains, axis=0), np.repeat(mu, chains, axis=0), U, L,
+                                          rng, sweeps, burn_in)
+    mean_x = chain_means.reshape(count, chains, K - 1).mean(axis=1)
     means = np.clip(centre + mean_x @ mapping.T, 0.0, None)
     return means / means.sum(axis=1, keepdims=True)
 

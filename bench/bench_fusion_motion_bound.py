@@ -73,9 +73,11 @@ sys.path.insert(0, str(REPO_ROOT))
 
 from bench.bench_fusion_bound import (AGES_S, DEFAULT_DRAWS, DEFAULT_SEED, DEFAULT_SEEDS,  # noqa: E402
                                       DEFAULT_TRAJECTORIES, RATES_HZ, STREAM_OPTIONS, TARGET, at_age,
-                                      bound_for_car, car_groups, car_windows, coefficient_variance, draw, expected_errors,
-                                      frame_jacobian, sum_zero_basis, write_results)
+                                      bound_for_car, car_groups, car_windows, draw, expected_errors,
+                                      frame_jacobian, write_results)
 from bench.common import RESULTS_DIR, format_table, run_record  # noqa: E402
+from shape_estimator.perspective import coefficient_variance  # noqa: E402
+from shape_estimator.tracking import sum_zero_basis  # noqa: E402
 
 DEFAULT_WINDOWS_S = (0.2, 0.5, 1.0)
 

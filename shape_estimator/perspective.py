@@ -207,6 +207,13 @@ def refine(rotation, position, coefficients, keypoints, weights, basis, image: I
     return _fit(R, p, c, basis, keypoints, image, value)
 
 
+def coefficient_variance(num_shapes: int) -> float:
+    """sigma_c^2 = (K - 1) / (K^2 (K + 1)), the variance of one coefficient drawn uniformly on
+    the simplex: the spread of the shape prior (CameraShapeSharp, the track fusion)."""
+    K = num_shapes
+    return (K - 1) / (K ** 2 * (K + 1.0)) if K > 1 else 1.0
+
+
 def image_jacobian(rotation, position, coefficients, basis, image: ImageModel, with_shape: bool = True) -> np.ndarray:
     """(2 n, 6 [+ K]) Jacobian of the pixels pi(R S_i(c) + p) of the n points of ``basis``
     (K, n, 3) in (omega, p[, c]), R <- exp([omega]_x) R: d X / d omega = -[R S_i]_x,
@@ -635,7 +642,7 @@ class CameraShapeSharp:
         num_shapes = self.basis.shape[0]
         self.mean_coefficients = np.full(num_shapes, 1.0 / num_shapes)
         self.mean_shape = metric_shape(self.basis, self.mean_coefficients)
-        self.coefficient_variance = (num_shapes - 1) / (num_shapes ** 2 * (num_shapes + 1.0)) if num_shapes > 1 else 1.0
+        self.coefficient_variance = coefficient_variance(num_shapes)
         self.decisive_support = int(decisive_support) or DECISIVE_SUPPORT
         self.trusted_support = int(trusted_support) or TRUSTED_SUPPORT
         sy = intrinsics.fy / intrinsics.fx if intrinsics is not None else 1.0

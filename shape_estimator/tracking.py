@@ -120,8 +120,8 @@ from scipy.special import ndtr, ndtri
 from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics
-from .perspective import (MIN_DEPTH_FRACTION, Hypothesis, ImageModel, metric_shape, perspective_residuals,
-                          projection_jacobian)
+from .perspective import (MIN_DEPTH_FRACTION, Hypothesis, ImageModel, coefficient_variance, metric_shape,
+                          perspective_residuals, projection_jacobian)
 from .problem import ProblemError, validate_basis
 from .rotations import exp_so3, rotation_angle_deg
 
@@ -366,12 +366,6 @@ def simplex_qp(quadratic, linear, start=None, max_iterations: int = 200) -> np.n
         c[~free] = 0.0
         c /= c.sum()
     return c
-
-
-def coefficient_variance(num_shapes: int) -> float:
-    """sigma_c^2 of one coefficient drawn uniformly on the simplex (CameraShapeSharp's prior)."""
-    K = num_shapes
-    return (K - 1) / (K ** 2 * (K + 1.0)) if K > 1 else 1.0
 
 
 def pooled_noise_sq(terms, num_shapes: int) -> float:
@@ -650,7 +644,7 @@ def simplex_posterior_mean(quadratic, linear, noise_sq: float, start, chains: in
     if K == 1 or sweeps <= burn_in:
         point = np.ones(1) if K == 1 else (start if start.ndim == 1 else start.mean(axis=0)).copy()
         return (point, None) if return_chains else point
-    U = _simplex_basis(K)
+    U = sum_zero_basis(K)
     centre = np.full(K, 1.0 / K)
     A = U.T @ Q @ U / noise_sq
     a = U.T @ (Q @ centre + b) / noise_sq
@@ -663,11 +657,28 @@ def simplex_posterior_mean(quadratic, linear, noise_sq: float, start, chains: in
     mu = -L.T @ np.linalg.solve(A, a)
     rng = np.random.default_rng(seed)
     points = np.broadcast_to(start, (chains, K)) if start.ndim == 1 else start
+    chain_means, c = gibbs_simplex_sweeps(points, mu, U, L, rng, sweeps, burn_in)
+    mean = np.clip(centre + mapping @ chain_means.mean(axis=0), 0.0, None)
+    mean = mean / mean.sum()
+    return (mean, np.clip(c, 0.0, None)) if return_chains else mean
+
+
+def gibbs_simplex_sweeps(points, mu, U, L, rng, sweeps: int, burn_in: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Gibbs sampler of :func:`simplex_posterior_mean` for many chains at once, one row
+    each: the density of x ~ N(mu, I) (``mu`` (K-1,), or (chains, K-1): a problem per chain)
+    truncated to c = 1/K + U L^-T x >= 0 (``U`` sum_zero_basis(K), ``L`` the Cholesky factor
+    of the precision in U's coordinates), each conditional a truncated normal on the interval
+    c >= 0 leaves, from ``points`` (chains, K) on the simplex. Returns (each chain's mean of x
+    over the sweeps after ``burn_in``, Rao-Blackwellized: the conditionals' means, not the
+    draws, are averaged (chains, K-1); the chains' final states (chains, K))."""
+    K = U.shape[0]
+    centre = np.full(K, 1.0 / K)
+    mapping = U @ np.linalg.inv(L).T                   # c = centre + mapping @ x
     chains = len(points)
+    mu = np.broadcast_to(mu, (chains, K - 1))
     x = (points - centre) @ U @ L                       # the whitened coordinates: L^T U^T (c - centre)
     c = centre + x @ mapping.T                          # (chains, K)
-    total = np.zeros(K - 1)
-    count = 0
+    total = np.zeros((chains, K - 1))
     # per direction j: rest + mapping[:, j] t >= 0 bounds t below where mapping[k, j] > 0, above where < 0
     bounds = []
     for j in range(K - 1):
@@ -681,20 +692,16 @@ def simplex_posterior_mean(quadratic, linear, noise_sq: float, start, chains: in
             low = (rest[:, up] * up_scale).max(axis=1) if up.size else -infinite
             high = (rest[:, down] * down_scale).min(axis=1) if down.size else infinite
             high = np.maximum(high, low)
-            draw, conditional = _truncated_normal(rng, low - mu[j], high - mu[j])
-            x[:, j] = np.minimum(np.maximum(mu[j] + draw, low), high)
+            draw, conditional = _truncated_normal(rng, low - mu[:, j], high - mu[:, j])
+            x[:, j] = np.minimum(np.maximum(mu[:, j] + draw, low), high)
             c = rest + x[:, j, None] * column
             if sweep >= burn_in:
-                total[j] += float(np.sum(mu[j] + conditional))
-        if sweep >= burn_in:
-            count += chains
-    mean = np.clip(centre + mapping @ (total / count), 0.0, None)
-    mean = mean / mean.sum()
-    return (mean, np.clip(c, 0.0, None)) if return_chains else mean
+                total[:, j] += mu[:, j] + conditional
+    return total / max(sweeps - burn_in, 1), c
 
 
 @functools.lru_cache(maxsize=16)
-def _simplex_basis(count: int) -> np.ndarray:
+def sum_zero_basis(count: int) -> np.ndarray:
     """An orthonormal basis (count x count - 1) of {x : sum x = 0}."""
     basis, _ = np.linalg.qr(np.eye(count)[:, :-1] - 1.0 / count)
     return basis
@@ -1239,5 +1246,5 @@ def identity_switches(assignments) -> dict:
 
 __all__ = ['se3_exp', 'se3_log', 'se3_log_many', 'TrackerConfig', 'Tracker', 'Trackers', 'Track', 'TrackUpdate',
            'FusionTerm', 'FusionResult', 'simplex_qp', 'joint_fusion', 'simplex_posterior_mean', 'pooled_noise_sq',
-           'fuse_shape', 'fused_prior_weight', 'coefficient_variance',
+           'fuse_shape', 'fused_prior_weight', 'coefficient_variance', 'gibbs_simplex_sweeps', 'sum_zero_basis',
            'identity_switches', 'TENTATIVE', 'CONFIRMED', 'DELETED']

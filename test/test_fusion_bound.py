@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.bench_fusion_bound import (VARIANTS, car_windows, coefficient_variance, draw, expected_errors,
-                                      frame_jacobian, nuisance_directions, project_simplex, sample_errors,
-                                      schur_information, stream_options, sum_zero_basis, truncated_posterior_means)
+from bench.bench_fusion_bound import (VARIANTS, car_windows, draw, expected_errors, frame_jacobian,
+                                      nuisance_directions, project_simplex, sample_errors, schur_information,
+                                      stream_options, truncated_posterior_means)
 from bench.bench_streams import SETTINGS
 from bench.bench_streams import STREAM_OPTIONS as STREAMS_OPTIONS
 from shape_estimator.evaluation import shape_error
@@ -20,15 +20,9 @@ from shape_estimator.models import load_model
 from shape_estimator.perspective import ImageModel, PerspectiveFit, shape_information
 from shape_estimator.resources import resolve_share_path
 from shape_estimator.synth import StreamConfig, generate_stream
-from shape_estimator.tracking import coefficient_variance as tracking_coefficient_variance
-from shape_estimator.tracking import simplex_posterior_mean
+from shape_estimator.tracking import coefficient_variance, simplex_posterior_mean, sum_zero_basis
 
 CAR = load_model(resolve_share_path('config/models/car.yaml'))
-
-
-def test_the_prior_is_the_products():
-    for K in (2, 5, 12):
-        assert coefficient_variance(K) == pytest.approx(tracking_coefficient_variance(K))
 
 
 def test_sampled_posterior_error_matches_the_bayes_estimator_of_a_linear_gaussian_problem():

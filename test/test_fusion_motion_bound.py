@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-from bench.bench_fusion_bound import (DEFAULT_SEED, bound_for_car, car_windows, coefficient_variance, draw,
-                                      expected_errors, frame_jacobian, schur_information, sum_zero_basis)
+from bench.bench_fusion_bound import (DEFAULT_SEED, bound_for_car, car_windows, draw, expected_errors,
+                                      frame_jacobian, schur_information)
 from bench.bench_fusion_motion_bound import (constrained_information_dense, joint_fisher, motion_information,
                                              motion_map, window_groups)
+from shape_estimator.tracking import coefficient_variance, sum_zero_basis
 
 
 @pytest.fixture(scope='module')

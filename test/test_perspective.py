@@ -10,7 +10,7 @@ import pytest
 
 from shape_estimator.camera import Intrinsics
 from shape_estimator.models import BasisModel, load_model
-from shape_estimator.perspective import (CameraShapeSharp, Hypothesis, ImageModel, consensus_pose,
+from shape_estimator.perspective import (CameraShapeSharp, Hypothesis, ImageModel, coefficient_variance, consensus_pose,
                                          consensus_weak_perspective, metric_shape, perspective_residuals, planarity,
                                          reflection_twins, refine, shape_information, truncated_cost,
                                          weak_perspective_keypoints)
@@ -41,6 +41,13 @@ def car_view(seed, depth=12.0, noise_px=1.0, outlier_rate=0.0, missing_rate=0.2,
     config = SceneConfig(camera=camera, rotation='road', depth=depth, noise_px=noise_px, outlier_rate=outlier_rate,
                          missing_rate=missing_rate, fx=1000.0, fy=1000.0)
     return generate_scene(CAR, config, seed)
+
+
+def test_coefficient_variance_is_that_of_a_uniform_draw_on_the_simplex():
+    rng = np.random.default_rng(0)
+    for K in (2, 5, 12):
+        draws = rng.dirichlet(np.ones(K), 400_000)
+        assert coefficient_variance(K) == pytest.approx(draws.var(axis=0).mean(), rel=0.01)
 
 
 def test_residuals_are_the_pinhole_image():
