@@ -422,6 +422,10 @@ class Evaluation:
         if self.certificates is not None:
             summary['background_certified_detections'] = sum(r.background_certificate == 'certified'
                                                              for r in records)
+            # Certified when published or later on ~/certified: what a consumer of both topics has.
+            either = sum(r.status == 'certified' or r.background_certificate == 'certified' for r in records)
+            summary['certified_in_the_end_detections'] = either
+            summary['certified_in_the_end_rate'] = _rate(either, estimated)
         for metric in ERROR_METRICS + ('inlier_precision', 'inlier_recall', 'relative_gap'):
             summary[metric] = statistics(getattr(r, metric) for r in records)
         summary['solve_ms'] = percentiles(r.solve_ms for r in records)
@@ -654,12 +658,16 @@ def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = Non
                                     if translation_m['count'] else '')
                  + (f'; image translation error median {_format(translation_px["median"])} px'
                     if translation_px['count'] else '') + '.')
-    background = ('' if evaluation.certificates is None else
-                  f'; {overall["background_certified_detections"]} detections certified on ~/certified '
-                  f'({evaluation.certificates["received"]} certificates received)')
-    lines.append(f'- **Certified**: {overall["certified_detections"]} of {overall["estimated_detections"]} '
-                 f'estimates ({_percent(overall["certified_rate"])}){background}; {overall["failed_detections"]} '
-                 f'failed, {overall["missing_detections"]} missing.')
+    if evaluation.certificates is None:
+        certified = (f'{overall["certified_detections"]} of {overall["estimated_detections"]} estimates '
+                     f'({_percent(overall["certified_rate"])})')
+    else:
+        certified = (f'{overall["certified_in_the_end_detections"]} of {overall["estimated_detections"]} estimates '
+                     f'({_percent(overall["certified_in_the_end_rate"])}): {overall["certified_detections"]} when '
+                     f'published, {overall["background_certified_detections"]} by the background certifier on '
+                     f'~/certified ({evaluation.certificates["received"]} certificates received)')
+    lines.append(f'- **Certified**: {certified}; {overall["failed_detections"]} failed, '
+                 f'{overall["missing_detections"]} missing.')
     lines.append(f'- **Speed**: latency per frame p50 {_format(latency["p50"])} ms, p90 {_format(latency["p90"])} ms, '
                  f'p99 {_format(latency["p99"])} ms; solver time p50 {_format(solve["p50"])} ms.')
     dropped = frames['dropped_by_node']
@@ -675,7 +683,8 @@ def markdown_summary(evaluation: Evaluation, report_dir: str | Path | None = Non
               '|' + '---:|' * 14]
     for rate, part in summary['by_outlier_rate'].items():
         lines.append(f'| {100 * float(rate):.0f} % | {part["detections"]} | {part["estimated_detections"]} | '
-                     f'{_percent(part["certified_rate"])} | {part["failed_detections"]} | {part["missing_detections"]} | '
+                     f'{_percent(part.get("certified_in_the_end_rate", part["certified_rate"]))} | '
+                     f'{part["failed_detections"]} | {part["missing_detections"]} | '
                      f'{_format(part["rotation_error_deg"]["median"])} | {_format(part["rotation_error_deg"]["p90"])} | '
                      f'{_format(part["shape_error"]["median"])} | {_format(part["coefficient_error"]["median"])} | '
                      f'{_format(part[position_key]["median"])} | '

@@ -445,6 +445,10 @@ def test_per_track_figures_against_the_stream_written_by_hand(tmp_path):
     assert summary['frames']['missing_frame_numbers'] == [MISSING_FRAME]
     assert summary['overall']['detections'] == 17 and summary['overall']['certified_detections'] == 2
     assert summary['overall']['background_certified_detections'] == 1
+    # In the end (when published or later on ~/certified): the 3 frames the per-car table counts.
+    assert summary['overall']['certified_in_the_end_detections'] == 3 == sum(
+        car['frames_certified'] for car in summary['tracks']['cars'])
+    estimated = summary['overall']['estimated_detections']
     written = write_report(evaluation, tmp_path, plots=False)
     with open(written['tracks_csv']) as stream:
         rows = list(csv.DictReader(stream))
@@ -455,6 +459,8 @@ def test_per_track_figures_against_the_stream_written_by_hand(tmp_path):
     assert [r['background_certificate'] for r in detections if r['frame'] == '9' and r['truth_track_id'] == '7'] \
         == ['certified']
     markdown = written['markdown'].read_text()
+    assert (f'**Certified**: 3 of {estimated} estimates ({100 * 3 / estimated:.0f} %): 2 when published, 1 by the '
+            'background certifier on ~/certified (4 certificates received)') in markdown, markdown
     assert '## Per track' in markdown and '| 7 | a, b | 1 | 12 | 11 | 10 | 3 | 27 % |' in markdown
     assert '| 9 | c, a | 1 | 7 | 6 | 4 | 0 | 0 % | never | n/a |' in markdown
     # Independent views (no track ids in the truth): no per-track report.
