@@ -21,12 +21,17 @@ Frame -> [DetectionOutcome]): :class:`InProcess` associates the frame's detectio
 track's prediction as a hint (Detection.hints), and updates the track with the result's
 CameraEstimate (DetectionResult.camera). The baseline 'no hint'
 (setting 1car_10hz only) is the same without the prediction (tracks and fusion still run).
+The peer 'solvePnPRansac' (every setting; ``--no-peer``: none) is what a ROS user would run
+per frame today, :class:`PnPPerFrame`: each detection on its own through solvePnPRansac +
+solvePnPRefineLM on the mean car (bench_vs_pnp.pnp_pose: AP3P, 1000 iterations, 10 px), no
+tracks, the mean shape.
 
 Measured: solve time per detection (perf_counter around the solve) and per frame (the
 frame's association, solves and updates) against the frame period (does one core keep up
 with the real rate?); detections without an estimate (by reason); published estimates with a
 rotation error > 30 deg (and how many of them the published status flags: the solver's
-suspicion or the track's consistency check); identity switches
+suspicion or the track's consistency check); the median rotation error and the median position
+error |p - p*| / |p*| (a detection without an estimate counts as the worst); identity switches
 (shape_estimator.tracking.identity_switches against the truth's track ids), over all cars
 and over the cars that never overlap another car in the image (bounding boxes of their
 visible keypoints' true images); the shape error (shape_estimator.evaluation.shape_error:
@@ -68,7 +73,7 @@ import numpy as np  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.bench_vs_pnp import (parse_list, shipped_models, shipped_node_parameters,  # noqa: E402
+from bench.bench_vs_pnp import (parse_list, pnp_pose, shipped_models, shipped_node_parameters,  # noqa: E402
                                 shipped_pipeline_config, write_results)
 from bench.common import RESULTS_DIR, format_table, run_record  # noqa: E402
 from shape_estimator.detections import Detection, Frame  # noqa: E402
@@ -90,6 +95,7 @@ DEFAULT_SEED = 16
 DEFAULT_STREAMS, DEFAULT_DURATION_S = 3, 12.0
 QUICK_STREAMS, QUICK_DURATION_S = 1, 8.0
 BASELINE_SETTING = '1car_10hz'
+NO_HINT_SUFFIX, PNP_SUFFIX = ' (no hint)', ' (solvePnPRansac)'   # the baselines' rows
 STREAM_OPTIONS = dict(camera='perspective', noise_px=1.0, missing_rate=0.0, outlier_region='image')
 FUSION_AGES_S = (1.0, 5.0)
 TARGETS = {'fused_over_single_max': 0.5, 'catastrophic_max_up_to_rate': 0.3, 'identity_switches_non_overlapping': 0}
@@ -154,6 +160,31 @@ class InProcess:
         return outcomes
 
 
+class PnPPerFrame:
+    """Frame -> [DetectionOutcome]: the per-frame peer a ROS user writes today, each detection
+    on its own through solvePnPRansac + solvePnPRefineLM on the mean car (bench_vs_pnp.pnp_pose,
+    its settings; OpenCV's RNG seeded per detection), no tracks and no shape (the mean's)."""
+
+    def __init__(self, model, intrinsics):
+        self.mean_shape = model.shapes.mean(axis=0)
+        self.coefficients = np.full(model.num_shapes, 1.0 / model.num_shapes)
+        self.camera = intrinsics.matrix
+
+    def __call__(self, frame: Frame) -> list:
+        outcomes = []
+        for detection in frame.detections:
+            visible = detection.visible
+            seed = (frame.stamp_ns // 1_000_000 + 7919 * detection.index) & 0x7FFFFFFF
+            rotation, position, ms, _, message = pnp_pose(self.mean_shape[visible], detection.keypoints[visible],
+                                                          self.camera, int(seed))
+            if rotation is None:
+                outcomes.append(DetectionOutcome(detection.index, error=message, solve_ms=ms))
+            else:
+                outcomes.append(DetectionOutcome(detection.index, rotation=rotation, position=position,
+                                                 coefficients=self.coefficients, solve_ms=ms))
+        return outcomes
+
+
 def stream_frame(frame, category: str, stamp_ns: int) -> Frame:
     """The Frame the node would build from the stream's message (detection index = its id)."""
     return Frame(stamp_ns, 'camera_optical_frame',
@@ -193,6 +224,7 @@ def join_truth(stream, outcomes: dict) -> list:
                       'true_inliers': int(np.count_nonzero(truth.inliers)),
                       'track_id': None, 'error': 'no outcome', 'rotation_error_deg': float('inf'),
                       'shape_error_m': float('nan'), 'fused_shape_error_m': float('nan'), 'solve_ms': float('nan'),
+                      'position_error_fraction': float('inf'),
                       'suspect': '', 'status': '', 'hinted': False, 'source': '', 'certified': False}
             if outcome is not None:
                 record.update(track_id=outcome.track_id, error=outcome.error, solve_ms=outcome.solve_ms,
@@ -200,6 +232,8 @@ def join_truth(stream, outcomes: dict) -> list:
                               source=outcome.source, certified=outcome.certified)
                 if outcome.rotation is not None:
                     record['rotation_error_deg'] = rotation_angle_deg(outcome.rotation, truth.rotation)
+                    record['position_error_fraction'] = float(np.linalg.norm(outcome.position - truth.position)
+                                                              / np.linalg.norm(truth.position))
                     record['shape_error_m'] = shape_error(outcome.coefficients, truth.metric_coefficients, shapes)
                 if outcome.fused_coefficients is not None:
                     record['fused_shape_error_m'] = shape_error(outcome.fused_coefficients, truth.metric_coefficients,
@@ -224,6 +258,12 @@ def overlapping_cars(stream) -> set:
                 if np.all(low_a < high_b) and np.all(low_b < high_a):
                     overlapping |= {a, b}
     return overlapping
+
+
+def median_of_all(values) -> float:
+    """The median counting a missing estimate (inf) as the worst (percentile drops non-finite values)."""
+    values = [v for v in values if v is not None and not np.isnan(v)]
+    return float(np.median(values)) if values else float('nan')
 
 
 def percentile(values, q):
@@ -284,7 +324,8 @@ def summarize(streams: list) -> dict:
     for r in records:
         if not np.isfinite(r['rotation_error_deg']):
             messages[r['error'][:100]] = messages.get(r['error'][:100], 0) + 1
-    switches = {'all': 0, 'non_overlapping': 0, 'merges': 0, 'cars': 0, 'cars_non_overlapping': 0}
+    switches = {'all': 0, 'non_overlapping': 0, 'merges': 0, 'cars': 0, 'cars_non_overlapping': 0,
+                'tracked': any(r['track_id'] is not None for r in records)}
     fused = {age: [] for age in FUSION_AGES_S}
     per_car = []
     for s in streams:
@@ -328,6 +369,7 @@ def summarize(streams: list) -> dict:
         'catastrophic': len(catastrophic), 'catastrophic_flagged': len(flagged),
         'catastrophic_rate': len(catastrophic) / len(records) if records else float('nan'),
         'rotation_median_deg': percentile([r['rotation_error_deg'] for r in records], 50),
+        'position_median_fraction': median_of_all([r['position_error_fraction'] for r in records]),
         'inconsistent_flags': sum(1 for r in records if r['status']),
         'hinted_share': float(np.mean([r['hinted'] for r in records])) if records else float('nan'),
         'identity': switches,
@@ -354,14 +396,15 @@ def draw_stream(model, setting: str, rate: float, index: int, seed: int, duratio
 
 
 def run_setting(setting, rates, streams: int, duration_s: float, seed: int, model, pipeline, category,
-                hint: bool = True) -> dict:
+                hint: bool = True, pnp: bool = False) -> dict:
     by_rate = {}
     for rate in rates:
         runs = []
         for index in range(streams):
             stream = draw_stream(model, setting, rate, index, seed, duration_s)
             trackers = Trackers({category: model}, pipeline.config.intrinsics, TrackerConfig())
-            records, frames = run_stream(stream, InProcess(pipeline, trackers, hint=hint), category)
+            process = PnPPerFrame(model, stream.intrinsics) if pnp else InProcess(pipeline, trackers, hint=hint)
+            records, frames = run_stream(stream, process, category)
             runs.append({'records': records, 'frames': frames, 'overlapping': overlapping_cars(stream),
                          'rate_hz': stream.config.rate_hz, 'duration_s': len(stream.frames) / stream.config.rate_hz,
                          'trajectory': stream.config.trajectory, 'seed': stream.seed, 'cars': len(stream.cars)})
@@ -371,7 +414,8 @@ def run_setting(setting, rates, streams: int, duration_s: float, seed: int, mode
                                   if k in ('catastrophic', 'identity', 'shape')}}
                               for r in runs]
         by_rate[rate] = summary
-        print(f'    {setting}{"" if hint else " (no hint)"} at {rate:g}: {summary["detections"]} detections, '
+        label = PNP_SUFFIX if pnp else '' if hint else NO_HINT_SUFFIX
+        print(f'    {setting}{label} at {rate:g}: {summary["detections"]} detections, '
               f'solve {summary["solve_ms"]["median"]:.1f} ms median', flush=True)
     return by_rate
 
@@ -494,7 +538,7 @@ def _f(value, digits=3):
 
 def format_results(results: dict) -> str:
     header = ['setting', 'out', 'dets', 'err', 'solve ms 50/99', 'track ms 50/99', 'frame ms 99', 'in period', 'load',
-              'rot>30 (flag)',
+              'rot>30 (flag)', 'rot med', 'pos %',
               'IDSW quiet/all', 'mean m', 'single m', 'fused 1s', 'fused 5s', 'ratio 1s/5s', 'per car 1s/5s']
     rows = []
     for name, by_rate in results.items():
@@ -505,7 +549,9 @@ def format_results(results: dict) -> str:
                          f'{_f(s["other_ms"]["median"], 1)}/{_f(s["other_ms"]["p99"], 1)}',
                          _f(s['frame_ms']['p99'], 1), f'{100 * s["frames_within_period"]:.0f} %',
                          _f(s['core_load'], 2), f'{s["catastrophic"]} ({s["catastrophic_flagged"]})',
-                         f'{s["identity"]["non_overlapping"]}/{s["identity"]["all"]}',
+                         _f(s['rotation_median_deg'], 2), _f(100 * s['position_median_fraction'], 1),
+                         (f'{s["identity"]["non_overlapping"]}/{s["identity"]["all"]}' if s['identity']['tracked']
+                          else '-'),
                          _f(shape['mean_shape_median_m']), _f(shape['single_median_m']),
                          _f(shape['fused_1s_median_m']), _f(shape['fused_5s_median_m']),
                          f'{_f(shape["fused_1s_over_single"], 2)}/{_f(shape["fused_5s_over_single"], 2)}',
@@ -517,7 +563,7 @@ def format_results(results: dict) -> str:
 def check_targets(results: dict) -> list:
     lines = []
     for name, by_rate in results.items():
-        if name.endswith('(no hint)'):
+        if name.endswith((NO_HINT_SUFFIX, PNP_SUFFIX)):
             continue
         for rate, s in by_rate.items():
             problems = []
@@ -548,6 +594,7 @@ def main(argv=None) -> int:
     parser.add_argument('--rates', default=','.join(f'{r:g}' for r in DEFAULT_RATES), help='outlier rates')
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED)
     parser.add_argument('--no-baseline', action='store_true', help=f'skip the {BASELINE_SETTING} run without hints')
+    parser.add_argument('--no-peer', action='store_true', help='skip the solvePnPRansac rows')
     parser.add_argument('--quick', action='store_true',
                         help=f'{QUICK_STREAMS} stream of {QUICK_DURATION_S:g} s per setting and rate, '
                              'streams_quick.json')
@@ -592,8 +639,11 @@ def main(argv=None) -> int:
     for setting in settings:
         results[setting] = run_setting(setting, rates, streams, duration, args.seed, model, pipeline, category)
         if setting == BASELINE_SETTING and not args.no_baseline:
-            results[f'{setting} (no hint)'] = run_setting(setting, rates, streams, duration, args.seed, model,
-                                                          pipeline, category, hint=False)
+            results[f'{setting}{NO_HINT_SUFFIX}'] = run_setting(setting, rates, streams, duration, args.seed, model,
+                                                                pipeline, category, hint=False)
+        if not args.no_peer:
+            results[f'{setting}{PNP_SUFFIX}'] = run_setting(setting, rates, streams, duration, args.seed, model,
+                                                            pipeline, category, pnp=True)
     load_after = os.getloadavg()
     print()
     print(format_results(results))

@@ -218,12 +218,11 @@ def weak_emulation_error_px(scene) -> float:
     return float(np.max(np.linalg.norm(pinhole - weak, axis=1)))
 
 
-def run_pnp(shape: np.ndarray, coefficients: np.ndarray, scene, cv_seed: int):
-    """(EstimatedDetection, ms, RANSAC inliers) of solvePnPRansac + solvePnPRefineLM on ``shape``."""
-    camera, metric = pnp_camera(scene)
-    visible = scene.weights > 0
-    object_points = np.ascontiguousarray(shape[visible], dtype=np.float64)
-    image_points = np.ascontiguousarray(scene.keypoints[visible], dtype=np.float64)
+def pnp_pose(object_points, image_points, camera: np.ndarray, cv_seed: int):
+    """solvePnPRansac (PNP_OPTIONS) + solvePnPRefineLM on its inliers: (rotation, position or
+    None when no pose was found, ms, RANSAC inliers, why not found)."""
+    object_points = np.ascontiguousarray(object_points, dtype=np.float64)
+    image_points = np.ascontiguousarray(image_points, dtype=np.float64)
     cv2.setRNGSeed(cv_seed)
     start = time.perf_counter()
     try:
@@ -238,9 +237,18 @@ def run_pnp(shape: np.ndarray, coefficients: np.ndarray, scene, cv_seed: int):
     elapsed_ms = (time.perf_counter() - start) * 1e3
     count = 0 if inliers is None else len(inliers)
     if not found or inliers is None:
+        return None, None, elapsed_ms, count, message
+    return cv2.Rodrigues(rvec)[0], np.asarray(tvec, dtype=float).ravel(), elapsed_ms, count, ''
+
+
+def run_pnp(shape: np.ndarray, coefficients: np.ndarray, scene, cv_seed: int):
+    """(EstimatedDetection, ms, RANSAC inliers) of :func:`pnp_pose` on ``shape``'s visible points."""
+    camera, metric = pnp_camera(scene)
+    visible = scene.weights > 0
+    rotation, position, elapsed_ms, count, message = pnp_pose(shape[visible], scene.keypoints[visible], camera,
+                                                              cv_seed)
+    if rotation is None:
         return EstimatedDetection(index=0, failed=True, message=message, solve_ms=elapsed_ms), elapsed_ms, count
-    rotation = cv2.Rodrigues(rvec)[0]
-    position = np.asarray(tvec, dtype=float).ravel()
     if not metric:   # the image of the model origin, (u, v, 0) px, as the pipeline's image-plane pose
         position = np.array([*(camera[0, 0] * position[:2] / position[2] + camera[:2, 2]), 0.0])
     return (EstimatedDetection(index=0, failed=False, certified=False, rotation=rotation, position=position,

@@ -381,17 +381,23 @@ def streams_table(data: dict) -> list:
                          _percent(row.get('frames_within_period')),
                          f"{row.get('catastrophic', '-')} ({row.get('catastrophic_flagged', '-')} flagged)",
                          _number(row.get('rotation_median_deg')),
-                         f"{identity.get('non_overlapping', '-')} / {identity.get('all', '-')}",
+                         ('-' if row.get('position_median_fraction') is None
+                          else f"{100 * row['position_median_fraction']:.1f} %"),
+                         (f"{identity.get('non_overlapping', '-')} / {identity.get('all', '-')}"
+                          if identity.get('tracked', True) else '-'),
                          _number(shape.get('single_median_m'), 3),
                          f"{_number(shape.get('fused_1s_over_single'))} / {_number(shape.get('fused_5s_over_single'))}"])
     lines = [f"{_provenance(data)} {data.get('streams_per_rate', '?')} streams of {data.get('duration_s', '?')} s per "
              f"setting and outlier rate (seed {data.get('seed', '?')}), in one process. Solve time per detection; "
              '"in period": frames processed within the frame period; failures: rotation error > 30°; identity '
-             'switches over the cars that never overlap another / all cars; shape error in metres, single frames '
-             '(median), and the fused shape 1 s and 5 s after a car first appears over it.', '']
+             'switches over the cars that never overlap another / all cars; position error: |p - p*| / |p*|, median '
+             '(no estimate: the worst); shape error in metres, single frames (median), and the fused shape 1 s and '
+             '5 s after a car first appears over it. "(no hint)": without the track\'s prediction as a start; '
+             '"(solvePnPRansac)": each detection on its own through solvePnPRansac + solvePnPRefineLM on the mean '
+             'car (the peer of bench_vs_pnp: no tracks, the mean shape).', '']
     lines += _table(['setting', 'outliers', 'detections (no estimate)', 'solve ms median / p99', 'in period', 'failures',
-                     'rotation median [°]', 'identity switches', 'shape error single', 'fused 1 s / 5 s ÷ single'],
-                    rows)
+                     'rotation median [°]', 'position error', 'identity switches', 'shape error single',
+                     'fused 1 s / 5 s ÷ single'], rows)
     return lines
 
 
