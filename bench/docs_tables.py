@@ -577,6 +577,19 @@ def status_table() -> str:
                      + _span([row['shape']['fused_5s_over_own_single_per_car'] for _, _, row in runs],
                              lambda v: f'{v:.2f}'),
                      'target: 0.5' + _fusion_bound_note(), '`bench_streams.py --node`'])
+    in_process = _results('streams.json')
+    peer_suffix = ' (solvePnPRansac)'
+    if in_process and any(name.endswith(peer_suffix) for name in in_process['results']):
+        pairs = [(row, in_process['results'][setting + peer_suffix][rate])
+                 for setting, by_rate in in_process['results'].items() if setting + peer_suffix in in_process['results']
+                 for rate, row in by_rate.items()]
+        rows.append(['the same streams in one process: rotation error / position error (of the distance), medians',
+                     _span([ours['rotation_median_deg'] for ours, _ in pairs], lambda v: f'{v:.1f}', '°') + ' / '
+                     + _span([ours['position_median_fraction'] for ours, _ in pairs], lambda v: f'{100 * v:.1f}', ' %'),
+                     'solvePnPRansac per frame on the mean car: '
+                     + _span([peer['rotation_median_deg'] for _, peer in pairs], lambda v: f'{v:.1f}', '°') + ' / '
+                     + _span([peer['position_median_fraction'] for _, peer in pairs], lambda v: f'{100 * v:.1f}', ' %'),
+                     '`bench_streams.py`'])
     bilinear = _results('bilinear.json')
     if bilinear:
         target = bilinear['results']['target']
