@@ -116,6 +116,7 @@ class DetectionOutcome:
     position: np.ndarray | None = None
     coefficients: np.ndarray | None = None       # the frame's own (sum 1)
     fused_coefficients: np.ndarray | None = None
+    fused_position: np.ndarray | None = None     # the frame's pose at the track's fused shape (Tracker.pose_at)
     suspect: str = ''             # the solver's
     status: str = ''              # the track's consistency check
     solve_ms: float = float('nan')
@@ -155,6 +156,7 @@ class InProcess:
             outcomes.append(DetectionOutcome(
                 detection.index, track.track_id, track.state, rotation=estimate.rotation, position=estimate.position,
                 coefficients=estimate.coefficients, fused_coefficients=update.fused_coefficients,
+                fused_position=None if update.fused_pose is None else update.fused_pose[1],
                 suspect=estimate.suspect, status=update.status, solve_ms=solve_ms, hinted=hypothesis is not None,
                 source=estimate.source))
         return outcomes
@@ -224,7 +226,7 @@ def join_truth(stream, outcomes: dict) -> list:
                       'true_inliers': int(np.count_nonzero(truth.inliers)),
                       'track_id': None, 'error': 'no outcome', 'rotation_error_deg': float('inf'),
                       'shape_error_m': float('nan'), 'fused_shape_error_m': float('nan'), 'solve_ms': float('nan'),
-                      'position_error_fraction': float('inf'),
+                      'position_error_fraction': float('inf'), 'fused_position_error_fraction': float('nan'),
                       'suspect': '', 'status': '', 'hinted': False, 'source': '', 'certified': False}
             if outcome is not None:
                 record.update(track_id=outcome.track_id, error=outcome.error, solve_ms=outcome.solve_ms,
@@ -234,6 +236,9 @@ def join_truth(stream, outcomes: dict) -> list:
                     record['rotation_error_deg'] = rotation_angle_deg(outcome.rotation, truth.rotation)
                     record['position_error_fraction'] = float(np.linalg.norm(outcome.position - truth.position)
                                                               / np.linalg.norm(truth.position))
+                if outcome.fused_position is not None:
+                    record['fused_position_error_fraction'] = float(
+                        np.linalg.norm(outcome.fused_position - truth.position) / np.linalg.norm(truth.position))
                     record['shape_error_m'] = shape_error(outcome.coefficients, truth.metric_coefficients, shapes)
                 if outcome.fused_coefficients is not None:
                     record['fused_shape_error_m'] = shape_error(outcome.fused_coefficients, truth.metric_coefficients,
@@ -318,6 +323,7 @@ def summarize(streams: list) -> dict:
     records = [r for s in streams for r in s['records']]
     frames = [f for s in streams for f in s['frames']]
     solved = [r for r in records if np.isfinite(r['rotation_error_deg'])]
+    with_fused_pose = [r for r in records if np.isfinite(r['fused_position_error_fraction'])]
     catastrophic = [r for r in solved if r['rotation_error_deg'] > CATASTROPHIC_DEG]
     flagged = [r for r in catastrophic if r['suspect'] or r['status']]
     messages = {}
@@ -370,6 +376,12 @@ def summarize(streams: list) -> dict:
         'catastrophic_rate': len(catastrophic) / len(records) if records else float('nan'),
         'rotation_median_deg': percentile([r['rotation_error_deg'] for r in records], 50),
         'position_median_fraction': median_of_all([r['position_error_fraction'] for r in records]),
+        # The pose at the track's fused shape, over the frames that have one, and their own poses.
+        'fused_pose': {'frames': len(with_fused_pose),
+                       'position_median_fraction': median_of_all(r['fused_position_error_fraction']
+                                                                 for r in with_fused_pose),
+                       'own_position_median_fraction': median_of_all(r['position_error_fraction']
+                                                                     for r in with_fused_pose)},
         'inconsistent_flags': sum(1 for r in records if r['status']),
         'hinted_share': float(np.mean([r['hinted'] for r in records])) if records else float('nan'),
         'identity': switches,
@@ -482,7 +494,8 @@ def run_setting_node(setting, rates, streams: int, duration_s: float, seed: int,
 
 def format_node_results(results: dict) -> str:
     header = ['setting', 'out', 'frames', 'answered', 'q-drop', 'lat ms 50/99', 'certified', 'car min/med',
-              'gap s med/max', 'gap>1s', 'rot>30 (flag)', 'IDSW quiet/all', 'single m', 'fused 1s/5s', 'per car 1s/5s']
+              'gap s med/max', 'gap>1s', 'rot>30 (flag)', 'pos %', 'fused pose %', 'IDSW quiet/all', 'single m',
+              'fused 1s/5s', 'per car 1s/5s']
     rows = []
     for name, by_rate in results.items():
         for rate, s in by_rate.items():
@@ -495,6 +508,9 @@ def format_node_results(results: dict) -> str:
                          f'{_f(cert["median_max_gap_s"], 2)}/{_f(cert["max_gap_s"], 2)}',
                          f'{cert["cars_with_gap_over_1s"]}/{cert["cars"]}',
                          f'{s["catastrophic"]} ({s["catastrophic_flagged"]})',
+                         _f(100 * s['position_median_fraction'], 1),
+                         (f'{_f(100 * s["fused_pose"]["position_median_fraction"], 1)} ('
+                          f'{_f(100 * s["fused_pose"]["own_position_median_fraction"], 1)})'),
                          f'{s["identity"]["non_overlapping"]}/{s["identity"]["all"]}',
                          _f(shape['single_median_m']),
                          f'{_f(shape["fused_1s_over_single"], 2)}/{_f(shape["fused_5s_over_single"], 2)}',
@@ -538,7 +554,7 @@ def _f(value, digits=3):
 
 def format_results(results: dict) -> str:
     header = ['setting', 'out', 'dets', 'err', 'solve ms 50/99', 'track ms 50/99', 'frame ms 99', 'in period', 'load',
-              'rot>30 (flag)', 'rot med', 'pos %',
+              'rot>30 (flag)', 'rot med', 'pos %', 'fused pose %',
               'IDSW quiet/all', 'mean m', 'single m', 'fused 1s', 'fused 5s', 'ratio 1s/5s', 'per car 1s/5s']
     rows = []
     for name, by_rate in results.items():
@@ -550,6 +566,8 @@ def format_results(results: dict) -> str:
                          _f(s['frame_ms']['p99'], 1), f'{100 * s["frames_within_period"]:.0f} %',
                          _f(s['core_load'], 2), f'{s["catastrophic"]} ({s["catastrophic_flagged"]})',
                          _f(s['rotation_median_deg'], 2), _f(100 * s['position_median_fraction'], 1),
+                         (f'{_f(100 * s["fused_pose"]["position_median_fraction"], 1)} ('
+                          f'{_f(100 * s["fused_pose"]["own_position_median_fraction"], 1)})'),
                          (f'{s["identity"]["non_overlapping"]}/{s["identity"]["all"]}' if s['identity']['tracked']
                           else '-'),
                          _f(shape['mean_shape_median_m']), _f(shape['single_median_m']),

@@ -102,6 +102,18 @@ def _span(values, fmt, unit: str = '') -> str:
     return (low if low == high else f'{low}-{high}') + unit
 
 
+def _position_percent(value) -> str:
+    return '-' if value is None or not math.isfinite(value) else f'{100 * value:.1f} %'
+
+
+def _fused_pose_cell(fused_pose) -> str:
+    """The pose at the fused shape's position error (that of the same frames' own poses)."""
+    if not fused_pose or not fused_pose.get('frames'):
+        return '-'
+    return (f"{_position_percent(fused_pose['position_median_fraction'])} "
+            f"({_position_percent(fused_pose['own_position_median_fraction'])})")
+
+
 def _percent_span(values) -> str:
     return _span(values, lambda v: f'{100 * v:.0f}', ' %')
 
@@ -381,8 +393,8 @@ def streams_table(data: dict) -> list:
                          _percent(row.get('frames_within_period')),
                          f"{row.get('catastrophic', '-')} ({row.get('catastrophic_flagged', '-')} flagged)",
                          _number(row.get('rotation_median_deg')),
-                         ('-' if row.get('position_median_fraction') is None
-                          else f"{100 * row['position_median_fraction']:.1f} %"),
+                         _position_percent(row.get('position_median_fraction')),
+                         _fused_pose_cell(row.get('fused_pose')),
                          (f"{identity.get('non_overlapping', '-')} / {identity.get('all', '-')}"
                           if identity.get('tracked', True) else '-'),
                          _number(shape.get('single_median_m'), 3),
@@ -391,13 +403,14 @@ def streams_table(data: dict) -> list:
              f"setting and outlier rate (seed {data.get('seed', '?')}), in one process. Solve time per detection; "
              '"in period": frames processed within the frame period; failures: rotation error > 30°; identity '
              'switches over the cars that never overlap another / all cars; position error: |p - p*| / |p*|, median '
-             '(no estimate: the worst); shape error in metres, single frames (median), and the fused shape 1 s and '
+             '(no estimate: the worst); at the fused shape: the same for the pose re-fitted at the track\'s fused '
+             'shape (fused_pose), over the frames that have one (in brackets: those frames\' own); shape error in metres, single frames (median), and the fused shape 1 s and '
              '5 s after a car first appears over it. "(no hint)": without the track\'s prediction as a start; '
              '"(solvePnPRansac)": each detection on its own through solvePnPRansac + solvePnPRefineLM on the mean '
              'car (the peer of bench_vs_pnp: no tracks, the mean shape).', '']
     lines += _table(['setting', 'outliers', 'detections (no estimate)', 'solve ms median / p99', 'in period', 'failures',
-                     'rotation median [°]', 'position error', 'identity switches', 'shape error single',
-                     'fused 1 s / 5 s ÷ single'], rows)
+                     'rotation median [°]', 'position error', 'at the fused shape', 'identity switches',
+                     'shape error single', 'fused 1 s / 5 s ÷ single'], rows)
     return lines
 
 
@@ -415,6 +428,8 @@ def streams_node_table(data: dict) -> list:
                          f"{_percent(cert['min_car_share'])} / {_percent(cert['median_car_share'])}",
                          f"{_number(cert['median_max_gap_s'])} / {_number(cert['max_gap_s'])}",
                          f"{row.get('catastrophic', '-')}",
+                         _position_percent(row.get('position_median_fraction')),
+                         _fused_pose_cell(row.get('fused_pose')),
                          f"{row['identity'].get('non_overlapping', '-')} / {row['identity'].get('all', '-')}",
                          f"{_number(shape.get('fused_1s_over_own_single_per_car'))} / "
                          f"{_number(shape.get('fused_5s_over_own_single_per_car'))}"])
@@ -425,11 +440,13 @@ def streams_node_table(data: dict) -> list:
              'rate. Latency: the estimate\'s arrival after its frame was sent, ms; certified: detections whose '
              'estimate or background certificate is certified; per car: the share of its detections certified (the '
              'lowest / the median car) and the longest time without a certificate in its life, s (median / largest); '
-             'failures: rotation error > 30°; identity switches of the cars that never overlap another / all; fused '
-             'shape error ÷ the same car\'s single-frame median up to then, 1 s / 5 s after it appears (median over '
+             'failures: rotation error > 30°; position error: |p - p*| / |p*|, median, of the pose and of the pose at '
+             'the track\'s fused shape (fused_pose; in brackets: the same frames\' own pose); identity switches of the '
+             'cars that never overlap another / all; fused shape error ÷ the same car\'s single-frame median up to then, 1 s / 5 s after it appears (median over '
              'cars).', '']
     lines += _table(['setting', 'outliers', 'frames', 'answered', 'latency p50 / p99', 'certified', 'per car',
-                     'uncertified for [s]', 'failures', 'identity switches', 'fused ÷ single 1 s / 5 s'], rows)
+                     'uncertified for [s]', 'failures', 'position error', 'at the fused shape', 'identity switches',
+                     'fused ÷ single 1 s / 5 s'], rows)
     return lines
 
 
@@ -585,7 +602,10 @@ def status_table() -> str:
                  for rate, row in by_rate.items()]
         rows.append(['the same streams in one process: rotation error / position error (of the distance), medians',
                      _span([ours['rotation_median_deg'] for ours, _ in pairs], lambda v: f'{v:.1f}', '°') + ' / '
-                     + _span([ours['position_median_fraction'] for ours, _ in pairs], lambda v: f'{100 * v:.1f}', ' %'),
+                     + _span([ours['position_median_fraction'] for ours, _ in pairs], lambda v: f'{100 * v:.1f}', ' %')
+                     + '; a track\'s pose at its fused shape: '
+                     + _span([ours['fused_pose']['position_median_fraction'] for ours, _ in pairs
+                              if ours.get('fused_pose', {}).get('frames')], lambda v: f'{100 * v:.1f}', ' %'),
                      'solvePnPRansac per frame on the mean car: '
                      + _span([peer['rotation_median_deg'] for _, peer in pairs], lambda v: f'{v:.1f}', '°') + ' / '
                      + _span([peer['position_median_fraction'] for _, peer in pairs], lambda v: f'{100 * v:.1f}', ' %'),

@@ -158,7 +158,7 @@ class NodeSession:
 def outcomes_of(message, certified: dict, stamp_ns: int, outcome_type) -> list:
     """DetectionOutcome per entry of a ShapeEstimateArray; ``certified`` the ~/certified
     entries by (stamp, index)."""
-    from scipy.spatial.transform import Rotation
+    from msg_adapters.typed import pose_of
     outcomes = []
     for entry in message.estimates:
         index = int(entry.index)
@@ -173,10 +173,10 @@ def outcomes_of(message, certified: dict, stamp_ns: int, outcome_type) -> list:
         if int(entry.level) >= 2:
             outcomes.append(outcome_type(error=str(entry.message) or 'error', **common))
             continue
-        q = entry.pose.orientation
+        rotation, position = pose_of(entry.pose)
+        fused_pose = pose_of(entry.fused_pose) if entry.fused_pose_valid else (None, None)
         outcomes.append(outcome_type(
-            rotation=Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(),
-            position=np.array([entry.pose.position.x, entry.pose.position.y, entry.pose.position.z]),
+            rotation=rotation, position=position, fused_position=fused_pose[1],
             coefficients=np.asarray(entry.coefficients, dtype=float),
             suspect=str(entry.message) if int(entry.level) == 1 else '', **common))
     return outcomes

@@ -162,6 +162,13 @@ def estimate_entry(result, coefficient_output: str = 'normalized', message_types
     fused = _finite_vector(result.fused_coefficients) if result.fused_coefficients is not None else None
     if fused:
         entry.fused_coefficients = fused
+    fused_position = None if result.fused_position is None else _finite_vector(result.fused_position)
+    fused_quaternion = None if result.fused_quaternion is None else _finite_vector(result.fused_quaternion)
+    if fused_position and fused_quaternion:
+        entry.fused_pose_valid = True
+        entry.fused_pose.position.x, entry.fused_pose.position.y, entry.fused_pose.position.z = fused_position
+        (entry.fused_pose.orientation.x, entry.fused_pose.orientation.y, entry.fused_pose.orientation.z,
+         entry.fused_pose.orientation.w) = fused_quaternion
     entry.pose.position.x, entry.pose.position.y, entry.pose.position.z = position
     (entry.pose.orientation.x, entry.pose.orientation.y, entry.pose.orientation.z,
      entry.pose.orientation.w) = quaternion
@@ -206,31 +213,41 @@ def stamp_ns_of(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def pose_of(pose) -> tuple:
+    """(rotation (3, 3), position (3,)) of a geometry_msgs/Pose (rclpy or rosbags); (None,
+    None) when its orientation is not a finite, non-zero quaternion."""
+    from scipy.spatial.transform import Rotation
+    orientation, position = pose.orientation, pose.position
+    quaternion = np.array([orientation.x, orientation.y, orientation.z, orientation.w], dtype=float)
+    if not (np.all(np.isfinite(quaternion)) and np.linalg.norm(quaternion) > 0):
+        return None, None
+    return Rotation.from_quat(quaternion).as_matrix(), np.array([position.x, position.y, position.z], dtype=float)
+
+
 def estimated_detection(entry):
     """shape_estimator.evaluation.EstimatedDetection of one ShapeEstimate (an rclpy or a
     rosbags message object): what shape-eval needs from the node's outputs."""
-    from scipy.spatial.transform import Rotation
-
     from shape_estimator.evaluation import EstimatedDetection
     index, solve_ms, track_id = int(entry.index), float(entry.solve_time) * 1e3, str(entry.track_id)
     if int(entry.level) >= ERROR:
         return EstimatedDetection(index=index, failed=True, message=str(entry.message), solve_ms=solve_ms,
                                   track_id=track_id)
-    orientation, position = entry.pose.orientation, entry.pose.position
-    quaternion = np.array([orientation.x, orientation.y, orientation.z, orientation.w], dtype=float)
-    if not (np.all(np.isfinite(quaternion)) and np.linalg.norm(quaternion) > 0):
+    rotation, position = pose_of(entry.pose)
+    if rotation is None:
         return EstimatedDetection(index=index, failed=True, message='no pose', solve_ms=solve_ms,
                                   track_id=track_id)
     inliers = np.asarray(entry.inliers, dtype=bool)
     fused = np.asarray(entry.fused_coefficients, dtype=float)
+    fused_rotation = fused_position = None
+    if bool(getattr(entry, 'fused_pose_valid', False)):   # bags recorded before the field have none
+        fused_rotation, fused_position = pose_of(entry.fused_pose)
     return EstimatedDetection(
         index=index, failed=False, certified=bool(entry.certificate.certified), message=str(entry.message),
-        rotation=Rotation.from_quat(quaternion).as_matrix(),
-        position=np.array([position.x, position.y, position.z], dtype=float), metric=bool(entry.metric),
+        rotation=rotation, position=position, metric=bool(entry.metric),
         coefficients=np.asarray(entry.coefficients, dtype=float),
         relative_gap=float(entry.certificate.relative_gap), solve_ms=solve_ms,
         inliers=inliers if inliers.size else None, inlier_count=int(entry.inlier_keypoints), track_id=track_id,
-        fused_coefficients=fused if fused.size else None)
+        fused_coefficients=fused if fused.size else None, fused_rotation=fused_rotation, fused_position=fused_position)
 
 
 def estimated_frame_from_message(message, latency_ms: float = float('nan')):

@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .rotations import rotation_angle_deg
 
@@ -164,7 +165,8 @@ class EstimatedDetection:
     coefficients: any positive scaling (compared after normalization). inliers: (N,) bool
     when the estimator reports which keypoints it kept; inlier_count otherwise. track_id: the
     estimator's track of the detection ('' untracked); fused_coefficients: that track's fused
-    shape (any positive scaling)."""
+    shape (any positive scaling); fused_rotation, fused_position: the frame's pose at that
+    shape (None without one)."""
 
     index: int
     failed: bool
@@ -180,6 +182,8 @@ class EstimatedDetection:
     inlier_count: int | None = None
     track_id: str = ''
     fused_coefficients: np.ndarray | None = None
+    fused_rotation: np.ndarray | None = None     # the pose at the track's fused shape (metric only)
+    fused_position: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -207,7 +211,10 @@ def estimated_frame(result, stamp_ns: int | None = None) -> EstimatedFrame:
             metric=item.metric, coefficients=np.asarray(item.coefficients),
             relative_gap=float(estimate.certificate.relative_gap), solve_ms=item.solve_ms,
             inliers=inliers, inlier_count=item.inliers, track_id=item.track_id,
-            fused_coefficients=None if item.fused_coefficients is None else np.asarray(item.fused_coefficients)))
+            fused_coefficients=None if item.fused_coefficients is None else np.asarray(item.fused_coefficients),
+            fused_rotation=(None if item.fused_quaternion is None
+                            else Rotation.from_quat(item.fused_quaternion).as_matrix()),
+            fused_position=None if item.fused_position is None else np.asarray(item.fused_position)))
     stamp = result.stamp_ns if stamp_ns is None else stamp_ns
     return EstimatedFrame(int(stamp), tuple(detections), float(result.process_ms))
 
@@ -250,7 +257,8 @@ class DetectionRecord:
     """One row of the report (one truth detection). Streams: ``truth_track_id`` (the object's
     persistent id), ``track_id`` (the estimator's track), ``background_certificate`` ('certified'
     or 'uncertified' when a certificate of this frame and track came on ~/certified, else ''),
-    ``fused_shape_error`` (the shape error of the track's fused shape)."""
+    ``fused_shape_error`` (the shape error of the track's fused shape), ``fused_rotation_error_deg``
+    and ``fused_translation_error_m`` (the errors of the frame's pose at that shape, fused_pose)."""
 
     frame: int
     stamp_ns: int
@@ -275,6 +283,8 @@ class DetectionRecord:
     track_id: str = ''
     background_certificate: str = ''
     fused_shape_error: float = float('nan')
+    fused_rotation_error_deg: float = float('nan')
+    fused_translation_error_m: float = float('nan')
 
 
 def _truncated(coefficients, truth: TruthDetection) -> np.ndarray:
@@ -302,6 +312,9 @@ def evaluate_detection(truth: TruthDetection, estimate: EstimatedDetection | Non
         return record
     record.status = 'certified' if estimate.certified else 'uncertified'
     record.relative_gap = estimate.relative_gap
+    if estimate.fused_rotation is not None and estimate.fused_position is not None and truth.position is not None:
+        record.fused_rotation_error_deg = rotation_angle_deg(estimate.fused_rotation, truth.rotation)
+        record.fused_translation_error_m = float(np.linalg.norm(estimate.fused_position - truth.position))
     record.rotation_error_deg = rotation_angle_deg(estimate.rotation, truth.rotation)
     if estimate.position is not None:
         if estimate.metric and truth.position is not None:
@@ -602,6 +615,7 @@ def track_report(evaluation: Evaluation) -> dict | None:
     detected = sum(c['frames_detected'] for c in cars)
     certified = sum(c['frames_certified'] for c in cars)
     rotation = [r.rotation_error_deg for r in tracked if r.status in ('certified', 'uncertified')]
+    with_fused_pose = [r for r in tracked if np.isfinite(r.fused_translation_error_m)]
     fused = {}
     for key in (f'{after:g}s' for after in FUSED_AFTER_S):
         judged = [c['fused'][key] for c in cars if c['fused'][key]['fused_shape_error'] is not None]
@@ -622,6 +636,12 @@ def track_report(evaluation: Evaluation) -> dict | None:
         'largest_certified_gap_s': _largest(c['largest_certified_gap_s'] for c in cars),
         'first_certificate_after_s_max': _largest(c['first_certificate_after_s'] for c in cars),
         'rotation_error_deg': statistics(rotation),
+        # The frames with a pose at their track's fused shape: its errors and the frames' own.
+        'fused_pose': {'frames': len(with_fused_pose),
+                       'position_error_m': statistics(r.fused_translation_error_m for r in with_fused_pose),
+                       'own_position_error_m': statistics(r.translation_error_m for r in with_fused_pose),
+                       'rotation_error_deg': statistics(r.fused_rotation_error_deg for r in with_fused_pose),
+                       'own_rotation_error_deg': statistics(r.rotation_error_deg for r in with_fused_pose)},
         'merges': identity['merges'],
         'fused': fused,
         'certificates': evaluation.certificates,
@@ -710,6 +730,16 @@ def _fused_cell(fused: Mapping) -> str:
     return f'{_format(fused["fused_shape_error"])} ({_format(fused["single_shape_error"])})'
 
 
+def _fused_pose_line(fused_pose: Mapping) -> list:
+    if not fused_pose['frames']:
+        return []
+    return [f'- **Pose at the fused shape** (fused_pose, {fused_pose["frames"]} frames): position error median '
+            f'{_format(fused_pose["position_error_m"]["median"])} m against '
+            f'{_format(fused_pose["own_position_error_m"]["median"])} m for the same frames\' own pose; rotation error '
+            f'median {_format(fused_pose["rotation_error_deg"]["median"])}° against '
+            f'{_format(fused_pose["own_rotation_error_deg"]["median"])}°.']
+
+
 def track_lines(tracks: Mapping) -> list:
     """The per-track part of the Markdown summary: a paragraph of totals and a row per car."""
     totals, cars = tracks['totals'], tracks['cars']
@@ -738,6 +768,7 @@ def track_lines(tracks: Mapping) -> list:
              f'- **Rotation**: error median {_format(totals["rotation_error_deg"]["median"])}°, max '
              f'{_format(totals["rotation_error_deg"]["max"])}°; {totals["rotation_errors_over_30_deg"]} estimates '
              f'off by more than {CATASTROPHIC_DEG:g}°.',
+             *_fused_pose_line(totals['fused_pose']),
              f'- **Fused shape** (shape error, model units; medians over the cars seen that long, and of each '
              'car\'s fused / single ratio): '
              + (fused or 'no car was seen for 1 s with a fused shape') + '.',

@@ -56,7 +56,8 @@ from shape_estimator.camera import Intrinsics
 from shape_estimator.detections import DetectionError
 from shape_estimator.parallel import PipelineBuildError, PipelineSpec, ProcessPool, WorkerDied, limit_blas_threads
 from shape_estimator.pipeline import (COEFFICIENT_OUTPUTS, SCORE_TO_WEIGHT, CertifyRequest, DetectionResult,
-                                      EstimationPipeline, FrameResult, PipelineConfig, load_models)
+                                      EstimationPipeline, FrameResult, PipelineConfig, fused_pose_fields,
+                                      load_models)
 from shape_estimator.problem import ProblemError
 from shape_estimator.solvers import SOLVERS
 from shape_estimator.tracking import CONFIRMED, TrackerConfig, Trackers
@@ -674,6 +675,8 @@ class EstimatorCore:
                 changes['fused_coefficients'] = (fused if detection.camera is None or
                                                  spec.config.coefficient_output == 'normalized'
                                                  else fused * detection.scale)
+            if detection.ok:
+                changes.update(fused_pose_fields(detection, update.fused_pose, spec.models[detection.category]))
             if detection.ok and update.status and update.state == CONFIRMED:   # a tentative track vetoes nothing
                 previous = detection.suspect or ''
                 changes['suspect'] = (f'{previous}; ' if previous else '') + update.status

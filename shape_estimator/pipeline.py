@@ -185,6 +185,10 @@ class DetectionResult:
     camera: CameraEstimate | None = None      # shape_sharp's full estimate (e.g. for a track's fusion)
     track_id: str = ''                         # set by the caller that tracks objects
     fused_coefficients: np.ndarray | None = None   # the track's shape, in coefficient_output's convention
+    # The frame's pose re-fitted at the track's fused shape (tracking.Tracker.pose_at; metric
+    # only), as position and quaternion; None without one.
+    fused_position: np.ndarray | None = None
+    fused_quaternion: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -211,6 +215,20 @@ class DetectionResult:
     @property
     def rotation(self) -> np.ndarray | None:
         return None if self.quaternion is None else Rotation.from_quat(self.quaternion).as_matrix()
+
+
+def fused_pose_fields(result: DetectionResult, pose, model) -> dict:
+    """The DetectionResult fields of a track's pose at its fused shape (``pose``: (rotation,
+    position) in ``model``'s units, tracking.TrackUpdate.fused_pose) for a metric result, in the
+    result's units: {'fused_position', 'fused_quaternion'}; {} for None, an image-plane result
+    or a pose that is not finite."""
+    if pose is None or not result.metric:
+        return {}
+    rotation, position = (np.asarray(value, dtype=float) for value in pose)
+    if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(position))):
+        return {}
+    return {'fused_position': position * METRES_PER_UNIT.get(model.units, 1.0),
+            'fused_quaternion': Rotation.from_matrix(rotation).as_quat()}
 
 
 @dataclass(frozen=True)

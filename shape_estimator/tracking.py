@@ -18,7 +18,9 @@ The cycle per frame (stamps in nanoseconds, as :class:`shape_estimator.detection
 3. When the estimate is back: ``update = trackers.update(track, stamp_ns, estimate)``
    (``estimate`` None when the solve failed). ``update.status`` is '' or why the estimate
    disagrees with the track's prediction (for the WARN status); ``update.fused_coefficients``
-   is the track's shape to publish with the estimate.
+   is the track's shape to publish with the estimate, and ``update.fused_pose`` the frame's
+   pose re-fitted at that shape (:meth:`Tracker.pose_at`: the shape fixes the size, and with
+   it the depth, better than one frame does).
 
 Several frames may be in flight: association at frame k + 1 runs before the estimate of
 frame k is back; the prediction then extrapolates the last accepted pose over the longer
@@ -121,7 +123,7 @@ from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics
 from .perspective import (MIN_DEPTH_FRACTION, Hypothesis, ImageModel, coefficient_variance, metric_shape,
-                          perspective_residuals, projection_jacobian)
+                          perspective_residuals, projection_jacobian, refine)
 from .problem import ProblemError, validate_basis
 from .rotations import exp_so3, rotation_angle_deg
 
@@ -245,7 +247,9 @@ class TrackUpdate:
     """What :meth:`Tracker.update` did with one estimate: ``status`` '' or why the estimate
     disagrees with the track's prediction; ``fused``: its shape entered the fusion;
     ``adopted``: its pose entered the track's motion; ``fused_coefficients``: the track's
-    fused shape after it (None before any frame was fused)."""
+    fused shape after it (None before any frame was fused); ``fused_pose``: (rotation,
+    position) of the frame re-fitted at that shape (:meth:`Tracker.pose_at`; None without
+    intrinsics, a fused shape or the frame's data)."""
 
     track_id: int
     state: str
@@ -253,6 +257,7 @@ class TrackUpdate:
     fused: bool
     adopted: bool
     fused_coefficients: np.ndarray | None
+    fused_pose: tuple | None = None
 
 
 def _skew(vector) -> np.ndarray:
@@ -1146,7 +1151,30 @@ class Tracker:
                                           None if keypoints is None else np.asarray(estimate.position, dtype=float)))
             track._fused_valid = False
             fused = True
-        return TrackUpdate(track.track_id, track.state, status, fused, adopted, fused_shape())
+        shape = fused_shape()
+        return TrackUpdate(track.track_id, track.state, status, fused, adopted, shape,
+                           self.pose_at(estimate, keypoints_seen, shape))
+
+    def pose_at(self, estimate, keypoints, coefficients) -> tuple | None:
+        """The frame's pose re-fitted with the shape held at ``coefficients`` (the track's fused
+        shape): perspective.refine with the shape fixed, from the frame's own pose, on the
+        keypoints and weights of the frame's shape model (:meth:`_frame_data`). The fused shape
+        is known better than one frame's (the frames share it), and with the shape the size, so
+        the depth: on the car streams the median position error is 0.2-0.8 times the frame's own
+        (docs/tracking.md). (rotation, position); None without intrinsics (weak perspective
+        has no metric pose to refit), coefficients or the frame's data, or when the fit is not
+        finite."""
+        if coefficients is None or self.image.weak:
+            return None
+        keypoints, weights = self._frame_data(estimate, keypoints)
+        if keypoints is None:
+            return None
+        fit = refine(np.asarray(estimate.rotation, dtype=float), np.asarray(estimate.position, dtype=float),
+                     np.asarray(coefficients, dtype=float), keypoints, weights, self.basis, self.image,
+                     fit_shape=False)
+        if not (np.isfinite(fit.objective) and np.all(np.isfinite(fit.rotation)) and np.all(np.isfinite(fit.position))):
+            return None
+        return fit.rotation, fit.position
 
 
     def _frame_data(self, estimate, keypoints) -> tuple:

@@ -520,3 +520,36 @@ def test_shape_eval_reads_track_ids_fused_shapes_and_the_certified_topic(tmp_pat
     summary = json.loads((report / 'report.json').read_text())
     assert_tracks_as_expected(summary['tracks'])
     assert (report / 'tracks.csv').exists()
+
+
+def test_the_pose_at_the_fused_shape_is_judged_beside_the_frames_own(tmp_path):
+    # Two frames of one car 10 m ahead: the own poses 0.4 m and 3 deg off, the poses at the
+    # fused shape 0.1 m and 1 deg off; a third frame without a fused pose counts in neither.
+    truth_position = np.array([0.0, 0.0, 10.0])
+
+    def about_z(degrees):
+        return exp_so3([0.0, 0.0, np.radians(degrees)])
+    truths, estimates = [], []
+    for k in range(3):
+        stamp = TRACK_START_NS + k * TRACK_PERIOD_NS
+        truths.append(TruthFrame(stamp, k, 0.0, (TruthDetection(0, 'box', np.eye(3), np.array([1.0, 0.0]),
+                                                                position=truth_position, track_id=3),),
+                                 {'box': 'box.yaml'}))
+        fused = {} if k == 0 else {'fused_rotation': about_z(1.0), 'fused_position': truth_position + [0.1, 0, 0]}
+        estimates.append(EstimatedFrame(stamp, (EstimatedDetection(
+            0, failed=False, rotation=about_z(3.0), position=truth_position + [0, 0.4, 0], metric=True,
+            coefficients=np.array([1.0, 0.0]), track_id='t', **fused),), 10.0))
+    evaluation = evaluate(truths, estimates, {'box': lifted_shapes()})
+    records = evaluation.records
+    assert np.isnan(records[0].fused_translation_error_m)
+    assert [r.fused_translation_error_m for r in records[1:]] == pytest.approx([0.1, 0.1])
+    assert [r.fused_rotation_error_deg for r in records[1:]] == pytest.approx([1.0, 1.0])
+    fused_pose = evaluation.summary()['tracks']['totals']['fused_pose']
+    assert fused_pose['frames'] == 2
+    assert fused_pose['position_error_m']['median'] == pytest.approx(0.1)
+    assert fused_pose['own_position_error_m']['median'] == pytest.approx(0.4)
+    assert fused_pose['rotation_error_deg']['median'] == pytest.approx(1.0)
+    assert fused_pose['own_rotation_error_deg']['median'] == pytest.approx(3.0)
+    markdown = write_report(evaluation, tmp_path, plots=False)['markdown'].read_text()
+    assert ('**Pose at the fused shape** (fused_pose, 2 frames): position error median 0.1 m against 0.4 m for '
+            "the same frames' own pose; rotation error median 1° against 3°.") in markdown, markdown

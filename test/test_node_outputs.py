@@ -290,6 +290,18 @@ def test_background_certificates_name_the_frame_and_track_they_prove(peer, toy_f
         carried = stamp_to_ns(entry.track_certified_stamp)
         assert carried == (later if entry.certificate.certified else newest_certified) or carried > newest_certified
         assert carried in published                   # always the stamp of a frame of the track
+        # The frames' poses at their track's fused shape come with them once the track has one
+        # (the first frame's has none; frame 20, 1.5 s after the others, starts a new track).
+        by_stamp = {stamp_to_ns(m.header.stamp): m.estimates[0] for m in estimates.wait_for(7, TIMEOUT_S)}
+        first_six = [by_stamp[stamp] for stamp in sorted(published)[:6]]
+        assert not first_six[0].fused_pose_valid and first_six[-1].fused_pose_valid, \
+            [e.fused_pose_valid for e in first_six]
+        for entry in first_six:
+            assert entry.fused_pose_valid == (len(entry.fused_coefficients) == TOY.num_shapes)
+            if entry.fused_pose_valid:
+                fused_position = entry.fused_pose.position
+                assert np.linalg.norm(np.array([fused_position.x, fused_position.y, fused_position.z])
+                                      - scene.truth.position) < 0.03 * config.depth
     finally:
         estimator.process.close()
 

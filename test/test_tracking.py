@@ -441,10 +441,9 @@ def test_a_coasting_track_does_not_take_a_new_car_its_own_new_track_fits():
 
 
 @functools.lru_cache(maxsize=None)
-def fused_over_a_stream(trajectory: str, seed: int):
+def tracked_car(trajectory: str, seed: int):
     """5 s of one car at 10 Hz (20 % outliers, 1 px), solved in order with the track's
-    prediction: {age: (fused shape error after the frames up to that age, median single-frame
-    shape error of those frames, median single-frame error of all 51 frames)} at 1 and 5 s."""
+    prediction: (its 51 frames, tracked()'s records)."""
     stream = generate_stream(CAR, StreamConfig(trajectory=trajectory, cars=1, duration_s=6.0, rate_hz=10.0,
                                                outlier_rate=0.2, noise_px=1.0), seed=seed)
     car = stream.cars[0]
@@ -452,6 +451,15 @@ def fused_over_a_stream(trajectory: str, seed: int):
     assert len(frames) == 51                              # 5 s of the car
     _, out = tracked(stream, shipped_solver(), frames)
     assert len({track.track_id for _, _, track, _, _ in out}) == 1
+    return frames, out
+
+
+@functools.lru_cache(maxsize=None)
+def fused_over_a_stream(trajectory: str, seed: int):
+    """tracked_car's stream: {age: (fused shape error after the frames up to that age, median
+    single-frame shape error of those frames, median single-frame error of all 51 frames)} at 1
+    and 5 s."""
+    frames, out = tracked_car(trajectory, seed)
     single = [shape_error(e.coefficients, item.truth.metric_coefficients, CAR.shapes) for _, item, _, e, _ in out]
     result = {}
     for index, (frame, item, _, _, update) in enumerate(out):
@@ -512,6 +520,48 @@ def test_the_fused_shape_is_never_far_worse_than_the_single_frames(trajectory, s
     # before the frames were re-linearized at the fused shape, 1.77 times, pass seed 3).
     for age, (fused, single, single_all) in fused_over_a_stream(trajectory, seed).items():
         assert fused <= 1.5 * min(single, single_all), (age, fused, single, single_all)
+
+
+def test_the_pose_at_the_fused_shape_is_nearer_the_truth_than_the_frames_own():
+    # The shape fixes the size and with it the depth: held at the track's fused shape, the
+    # frame's pose refits closer to the truth once the track is 1 s old. Measured on these six
+    # 5 s streams, pooled: median position error 0.76 of the frames' own (per stream 0.43-1.19:
+    # where the fused shape is no better than one frame's, stop_and_go seed 0, the position is
+    # 0.08 % of the distance worse), rotation 0.79 (per stream 0.64-0.95).
+    own, fused, own_rotation, fused_rotation = [], [], [], []
+    for trajectory, seed in (('pass', 1), ('pass', 3), ('turn', 3), ('stop_and_go', 3), ('turn', 0),
+                             ('stop_and_go', 0)):
+        frames, out = tracked_car(trajectory, seed)
+        stream_own, stream_fused = [], []
+        for frame, item, _, estimate, update in out:
+            if frame.time_s - frames[0].time_s < 1.0:
+                continue
+            assert update.fused_pose is not None
+            rotation, position = update.fused_pose
+            truth = item.truth
+            distance = np.linalg.norm(truth.position)
+            stream_own.append(np.linalg.norm(estimate.position - truth.position) / distance)
+            stream_fused.append(np.linalg.norm(position - truth.position) / distance)
+            own_rotation.append(rotation_angle_deg(estimate.rotation, truth.rotation))
+            fused_rotation.append(rotation_angle_deg(rotation, truth.rotation))
+        assert len(stream_fused) == 41
+        assert np.median(stream_fused) <= 1.3 * np.median(stream_own), (trajectory, seed)
+        own += stream_own
+        fused += stream_fused
+    assert np.median(fused) <= 0.85 * np.median(own), (np.median(fused), np.median(own))
+    assert np.median(fused_rotation) <= 0.9 * np.median(own_rotation), (np.median(fused_rotation),
+                                                                        np.median(own_rotation))
+
+
+def test_no_pose_at_the_fused_shape_without_intrinsics_or_a_fused_shape():
+    stream = generate_stream(CAR, StreamConfig(trajectory='pass', cars=1, duration_s=1.0, rate_hz=10.0,
+                                               camera='weak'), seed=2)
+    tracker = Tracker('car', CAR)                          # weak perspective: no metric pose to refit
+    frame = next(f for f in stream.frames if f.detections)
+    (detection, track), = tracker.associate(stamp_ns(frame), detections_of(frame))
+    estimate = noisy_estimate(frame.detections[0], np.random.default_rng(0), weak=True)
+    assert tracker.update(track, stamp_ns(frame), estimate).fused_pose is None
+    assert Tracker('car', CAR, INTRINSICS).pose_at(estimate, frame.detections[0].keypoints, None) is None
 
 
 def test_the_fused_shape_is_re_estimated_at_most_every_fusion_period():

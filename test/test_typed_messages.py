@@ -159,16 +159,35 @@ def test_round_trip_keeps_every_value_of_the_pipeline_results(frames):
     assert all(not frame.results[1].ok for _, frame in frames)
 
 
-def test_track_id_and_fused_shape_travel_with_the_estimate(frames):
+def test_track_id_fused_shape_and_fused_pose_travel_with_the_estimate(frames):
     from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from shape_estimator.pipeline import fused_pose_fields
+    turn = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
     for pipeline, frame in frames:
-        results = [replace(r, track_id=f'car-{i}', fused_coefficients=(None if not r.ok else r.coefficients * 0 + 0.5))
+        model = pipeline.models[frame.results[0].category]
+        results = [replace(r, track_id=f'car-{i}', fused_coefficients=(None if not r.ok else r.coefficients * 0 + 0.5),
+                           **({} if not r.ok else fused_pose_fields(r, (turn @ r.rotation, r.position + 0.25), model)))
                    for i, r in enumerate(frame.results)]
-        message = through_cdr(typed.estimates_message(replace(frame, results=results), stamp_ns=0,
-                                                      coefficient_output=pipeline.config.coefficient_output))
+        data = serialize_message(typed.estimates_message(replace(frame, results=results), stamp_ns=0,
+                                                         coefficient_output=pipeline.config.coefficient_output))
+        message = deserialize_message(data, ShapeEstimateArray)
         for i, (entry, result) in enumerate(zip(message.estimates, results)):
             assert entry.track_id == f'car-{i}'
             assert list(entry.fused_coefficients) == ([] if not result.ok else [0.5] * len(result.coefficients))
+            # The pose at the fused shape: metric estimates only (an image-plane pose has none).
+            assert entry.fused_pose_valid == (result.ok and result.metric)
+        # Read back, by rclpy and by rosbags (the bag tools' reader) from the same CDR.
+        for read in (message, typestore().deserialize_cdr(data, typed.FRAME_MSGTYPE)):
+            for got, result in zip(typed.estimated_frame_from_message(read).detections, results):
+                if result.ok and result.metric:
+                    np.testing.assert_allclose(got.fused_rotation, turn @ result.rotation, atol=1e-12)
+                    np.testing.assert_allclose(got.fused_position, result.position + 0.25, atol=1e-12)
+                else:
+                    assert got.fused_rotation is None and got.fused_position is None
+    assert any(r.metric for _, frame in frames for r in frame.results if r.ok)
 
 
 def test_track_certified_stamp_is_the_newest_certified_frame_of_the_track(frames):

@@ -116,6 +116,14 @@ ShapeCertificate certificate
 # padded differently by Fast-CDR and by rosbags, the bag tools' reader.)
 float64[] fused_coefficients
 
+# This frame's pose re-fitted with the shape held at fused_coefficients, on this frame's
+# inliers (as pose: model -> the header's frame, in `units`): the pose to use on a track. The
+# fused shape fixes the object's size, and with it the depth, better than one frame does (on
+# the car streams the median position error is 0.2-0.8 times the frame's own). Valid only when
+# fused_pose_valid (a track with a fused shape, and intrinsics); else the identity pose.
+geometry_msgs/Pose fused_pose
+bool fused_pose_valid
+
 # Wall time spent estimating this detection, seconds.
 float64 solve_time
 
