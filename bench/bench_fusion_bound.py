@@ -220,8 +220,7 @@ def truncated_posterior_means(data_information: np.ndarray, g: np.ndarray, U: np
     start = project_simplex(centre + mu @ mapping.T)                        # the Gaussian means, on the simplex
     chain_means, _ = gibbs_simplex_sweeps(np.repeat(start, chains, axis=0), np.repeat(mu, chains, axis=0), U, L,
                                           rng, sweeps, burn_in)
-    mean_x = chain_means.reshape(count, chains, K - 1).mean(axis=1)
-    means = np.clip(centre + mean_x @ mapping.T, 0.0, None)
+    means = np.clip(chain_means.reshape(count, chains, K).mean(axis=1), 0.0, None)
     return means / means.sum(axis=1, keepdims=True)
 
 

@@ -658,12 +658,11 @@ def simplex_posterior_mean(quadratic, linear, noise_sq: float, start, chains: in
     except np.linalg.LinAlgError:
         point = start if start.ndim == 1 else start.mean(axis=0)
         return (point.copy(), None) if return_chains else point.copy()
-    mapping = U @ np.linalg.inv(L).T                   # c = centre + mapping @ x, x ~ N(mu, I) truncated
-    mu = -L.T @ np.linalg.solve(A, a)
+    mu = -L.T @ np.linalg.solve(A, a)                  # the whitened mean (gibbs_simplex_sweeps' x ~ N(mu, I))
     rng = np.random.default_rng(seed)
     points = np.broadcast_to(start, (chains, K)) if start.ndim == 1 else start
     chain_means, c = gibbs_simplex_sweeps(points, mu, U, L, rng, sweeps, burn_in)
-    mean = np.clip(centre + mapping @ chain_means.mean(axis=0), 0.0, None)
+    mean = np.clip(chain_means.mean(axis=0), 0.0, None)
     mean = mean / mean.sum()
     return (mean, np.clip(c, 0.0, None)) if return_chains else mean
 
@@ -673,9 +672,9 @@ def gibbs_simplex_sweeps(points, mu, U, L, rng, sweeps: int, burn_in: int) -> tu
     each: the density of x ~ N(mu, I) (``mu`` (K-1,), or (chains, K-1): a problem per chain)
     truncated to c = 1/K + U L^-T x >= 0 (``U`` sum_zero_basis(K), ``L`` the Cholesky factor
     of the precision in U's coordinates), each conditional a truncated normal on the interval
-    c >= 0 leaves, from ``points`` (chains, K) on the simplex. Returns (each chain's mean of x
+    c >= 0 leaves, from ``points`` (chains, K) on the simplex. Returns (each chain's mean of c
     over the sweeps after ``burn_in``, Rao-Blackwellized: the conditionals' means, not the
-    draws, are averaged (chains, K-1); the chains' final states (chains, K))."""
+    draws, are averaged (chains, K); the chains' final states (chains, K))."""
     K = U.shape[0]
     centre = np.full(K, 1.0 / K)
     mapping = U @ np.linalg.inv(L).T                   # c = centre + mapping @ x
@@ -702,7 +701,7 @@ def gibbs_simplex_sweeps(points, mu, U, L, rng, sweeps: int, burn_in: int) -> tu
             c = rest + x[:, j, None] * column
             if sweep >= burn_in:
                 total[:, j] += mu[:, j] + conditional
-    return total / max(sweeps - burn_in, 1), c
+    return centre + (total / max(sweeps - burn_in, 1)) @ mapping.T, c
 
 
 @functools.lru_cache(maxsize=16)
@@ -762,12 +761,7 @@ class Track:
         self._frames = {stamp_ns: self.last_keypoints}   # stamp -> keypoints, until its estimate is back
         self.updates = 0
         self.estimates = 0
-        self._fused = None
-        self._fused_mode = None
-        self._fused_chains = None
-        self.fusion = None                               # the last FusionResult (fused_coefficients computes it)
-        self._fused_valid = False
-        self._fused_at_s = None                          # the newest fused frame's stamp at the last fusion
+        self.restart_fusion()                            # no fused shape yet
         self._motion_cache = None
         self._tracker = tracker
 
@@ -805,10 +799,10 @@ class Track:
     def restart_fusion(self) -> None:
         """Forget the fused frames and the fused shape (the shape starts anew from the next frames)."""
         self.terms.clear()
-        self._fused = self._fused_mode = self._fused_chains = None
-        self.fusion = None
+        self._fused = self._fused_mode = self._fused_chains = None   # the last fusion's shape, mode, chains
+        self.fusion = None                               # the last FusionResult (Track.fuse computes it)
         self._fused_valid = False
-        self._fused_at_s = None
+        self._fused_at_s = None                          # the newest fused frame's stamp at the last fusion
 
     @property
     def fusion_lag_s(self) -> float:
