@@ -217,6 +217,12 @@ class DetectionResult:
         return None if self.quaternion is None else Rotation.from_quat(self.quaternion).as_matrix()
 
 
+def published_units(model) -> tuple[float, str]:
+    """(factor, units) of a metric output of ``model``: metres for a model in m, cm or mm, the
+    model's own units otherwise (a 'unitless' model)."""
+    return METRES_PER_UNIT.get(model.units, 1.0), 'm' if model.units in METRES_PER_UNIT else model.units
+
+
 def fused_pose_fields(result: DetectionResult, pose, model) -> dict:
     """The DetectionResult fields of a track's pose at its fused shape (``pose``: (rotation,
     position) in ``model``'s units, tracking.TrackUpdate.fused_pose) for a metric result, in the
@@ -227,7 +233,7 @@ def fused_pose_fields(result: DetectionResult, pose, model) -> dict:
     rotation, position = (np.asarray(value, dtype=float) for value in pose)
     if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(position))):
         return {}
-    return {'fused_position': position * METRES_PER_UNIT.get(model.units, 1.0),
+    return {'fused_position': position * published_units(model)[0],
             'fused_quaternion': Rotation.from_matrix(rotation).as_quat()}
 
 
@@ -396,9 +402,8 @@ class EstimationPipeline:
         intrinsics = self.config.intrinsics
         perspective = None
         if intrinsics is not None:
-            units_factor = METRES_PER_UNIT.get(model.units, 1.0)
+            units_factor, units = published_units(model)
             metric_shape = np.tensordot(coefficients / scale, model.shapes, axes=1) * units_factor
-            units = 'm' if model.units in METRES_PER_UNIT else model.units
             points = used if np.count_nonzero(used) >= 3 else weights > 0
             perspective = metric_pose(estimate.rotation, metric_shape[points], keypoints[points],
                                       scale / units_factor, intrinsics)
@@ -425,8 +430,7 @@ class EstimationPipeline:
                 and np.all(np.isfinite(found.position)) and np.isfinite(found.scale) and found.scale > 0):
             raise ProblemError('estimate', f'{estimate.solver} returned a non-finite estimate')
         if found.metric:
-            units_factor = METRES_PER_UNIT.get(model.units, 1.0)
-            units = 'm' if model.units in METRES_PER_UNIT else model.units
+            units_factor, units = published_units(model)
             rotation, position = found.rotation, found.position * units_factor
             keypoints_camera = (np.tensordot(found.coefficients, model.shapes, axes=1) @ rotation.T
                                 + found.position) * units_factor
