@@ -50,7 +50,7 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from bench.common import RESULTS_DIR, format_table, frozen_heap, machine_info, source_state, write_json  # noqa: E402
+from bench.common import RESULTS_DIR, format_table, machine_info, send_paced, source_state, write_json  # noqa: E402
 from shape_estimator.cli.common import stop_process  # noqa: E402
 
 DDS_PROFILE = REPO_ROOT / 'config' / 'fastdds_localhost.xml'
@@ -331,22 +331,15 @@ def run_rate(peer: Peer, env: dict, messages, rate_hz: float, duration_s: float,
             cpu_start, load_start = cpu_seconds(node.process.pid), os.getloadavg()
             total = int(round(rate_hz * duration_s))
             sent = {}                      # stamp ns -> (frame index, monotonic send time)
-            with frozen_heap():
-                start = time.monotonic() + 0.05
-                late = 0
-                for i in range(total):
-                    target = start + i / rate_hz
-                    delay = target - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    elif delay < -0.5 / rate_hz:
-                        late += 1
-                    message = messages[i % (len(messages) - 1)]
-                    stamp = time.time_ns()
-                    message.header.stamp.sec, message.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-                    send_time = time.monotonic()
-                    peer.publisher.publish(message)
-                    sent[stamp] = (i, send_time)
+
+            def send(i):
+                message = messages[i % (len(messages) - 1)]
+                stamp = time.time_ns()
+                message.header.stamp.sec, message.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+                send_time = time.monotonic()
+                peer.publisher.publish(message)
+                sent[stamp] = (i, send_time)
+            start, late = send_paced([i / rate_hz for i in range(total)], 1.0 / rate_hz, send, lead_s=0.05)
             send_end = time.monotonic()
             send_end_wall = time.time_ns()
             cpu_send_end = cpu_seconds(node.process.pid)

@@ -100,6 +100,23 @@ def frozen_heap():
         gc.unfreeze()
 
 
+def send_paced(offsets_s, period_s: float, send, lead_s: float) -> tuple[float, int]:
+    """``send(i)`` for each ``offsets_s[i]`` at time.monotonic() start + offsets_s[i], start
+    ``lead_s`` from now, under :func:`frozen_heap`: (start, how many went out more than half
+    a ``period_s`` late)."""
+    with frozen_heap():
+        start = time.monotonic() + lead_s
+        late = 0
+        for i, offset in enumerate(offsets_s):
+            delay = start + offset - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5 * period_s:
+                late += 1
+            send(i)
+    return start, late
+
+
 def timed(function, *args, **kwargs):
     """(result, wall-clock seconds) of one call."""
     start = time.perf_counter()

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from bench.bench_node_rate import NodeProcess, Participant, health_values
-from bench.common import frozen_heap
+from bench.common import send_paced
 
 NODE = 'bench_streams_estimator'
 STARTUP_TIMEOUT_S = 60.0
@@ -125,18 +125,14 @@ class NodeSession:
         messages = [(frame, base_ns + int(round(frame.time_s * 1e9))) for frame in stream.frames]
         messages = [(frame, stamp, point_cloud2_from_frame(stream_frame(frame, category, stamp), self.categories))
                     for frame, stamp in messages]
-        with frozen_heap():
-            start = time.monotonic() + 0.2
-            sent = {}
-            late = 0
-            for frame, stamp, message in messages:
-                delay = start + frame.time_s - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                elif delay < -0.5 / stream.config.rate_hz:
-                    late += 1
-                sent[frame.index] = (stamp, time.monotonic())
-                self.peer.publisher.publish(message)
+        sent = {}
+
+        def send(i):
+            frame, stamp, message = messages[i]
+            sent[frame.index] = (stamp, time.monotonic())
+            self.peer.publisher.publish(message)
+        _, late = send_paced([frame.time_s for frame, _, _ in messages], 1.0 / stream.config.rate_hz, send,
+                             lead_s=0.2)
         stamps = {stamp for stamp, _ in sent.values()}
         deadline = time.monotonic() + DRAIN_TIMEOUT_S
         while time.monotonic() < deadline:
